@@ -1,0 +1,3 @@
+from gran_petsc.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,156 @@
+"""Wire a scene into a run: scene -> bed -> walls -> system -> solver -> load path -> output."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from gran_petsc import options as gopt
+from gran_petsc.bed import Bed, read_bed
+from gran_petsc.errors import UserError
+from gran_petsc.scene import load_scene, parse_scene
+from gran_petsc.walls import Die, make_wall
+
+BUILTIN = ("default",)
+
+
+def scene_from_arg(arg: str):
+    """A scene path, or the name of a built-in scene (gran_petsc/scenes/<name>.toml)."""
+    if arg in BUILTIN and not Path(arg).exists():
+        ref = resources.files("gran_petsc") / "scenes" / f"{arg}.toml"
+        path = Path(str(ref))
+        return parse_scene(path.read_text(), path)
+    return load_scene(arg)
+
+
+def load_bed(scene, comm) -> Bed:
+    p = scene.particles
+    if p["file"]:
+        path = Path(p["file"])
+        if not path.is_absolute():
+            path = scene.base_dir / path
+        return read_bed(path, len(scene.materials))
+    from gran_petsc.generate import generate_bed
+
+    return generate_bed(scene, comm)
+
+
+def make_die(scene, bed):
+    d = scene.die
+    if d is None:
+        return None
+    R = d["radius"]
+    if R <= bed.r.max():
+        raise UserError(f"[die] radius = {R} is not larger than the largest particle radius "
+                        f"{bed.r.max():.6g}")
+    bottom = d["bottom"] if d["bottom"] is not None else float((bed.x[:, 2] - bed.r).min())
+    height = d["height"] if d["height"] is not None else float((bed.x[:, 2] + bed.r).max()
+                                                               - bottom)
+    return Die(R, tuple(d["center"]), bottom, height)
+
+
+def make_walls(scene, die):
+    walls = die.walls(die.height0) if die else []
+    disp = [[0.0, 0.0, 0.0]] * len(walls)
+    names = [w.name for w in walls]
+    for spec in scene.walls:
+        walls.append(make_wall(spec))
+        disp.append(spec.displacement)
+        names.append(spec.name)
+    return walls, disp, names
+
+
+def check_geometry(bed, walls, max_overlap, line_offset=2):
+    """Refuse particles outside a wall or overlapping beyond ``max_overlap`` of a radius."""
+    for w in walls:
+        dist = w.distance(bed.x)
+        bad = dist < 0
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise UserError(f"particle {k} (bed row {k + line_offset}) at {bed.x[k].tolist()} "
+                            f"is outside wall {w.name!r}")
+        gamma = bed.r - dist
+        bad = gamma > max_overlap * bed.r
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise UserError(f"particle {k} (bed row {k + line_offset}) overlaps wall {w.name!r} "
+                            f"by {gamma[k] / bed.r[k]:.3g} of its radius (limit {max_overlap})")
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(bed.x).query_pairs(2 * bed.r.max(), output_type="ndarray")
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        d = np.linalg.norm(bed.x[i] - bed.x[j], axis=1)
+        gamma = bed.r[i] + bed.r[j] - d
+        rel = gamma / np.minimum(bed.r[i], bed.r[j])
+        if rel.max() > max_overlap:
+            k = int(np.argmax(rel))
+            raise UserError(f"particles {i[k]} and {j[k]} (bed rows {i[k] + line_offset}, "
+                            f"{j[k] + line_offset}) overlap by {rel[k]:.3g} of the smaller "
+                            f"radius (limit {max_overlap}); is the bed in mm?")
+
+
+def build_path(scene, bed, walls, disp, die):
+    from gran_petsc.loading import LoadPath
+
+    path = LoadPath(walls, disp, scene.load["steps"], die=die, solid_volume=bed.solid_volume())
+    if die is not None:
+        path.rho0 = die.density(path.solid_volume, die.height0)
+        path.rho_final = scene.die["final_density"]
+        if path.rho_final <= path.rho0:
+            raise UserError(f"[die] final_density = {path.rho_final} must exceed the initial "
+                            f"relative density {path.rho0:.4f} (die radius {die.radius}, gap "
+                            f"{die.height0:.6g})")
+        if path.rho0 > 1.0 + 1e-9:
+            raise UserError(f"initial relative density {path.rho0:.4f} > 1: the die is smaller "
+                            "than the particles' volume")
+    return path
+
+
+def run(scene_arg, out, resume=False, overwrite=False):
+    """Run a scene; returns the summary rows (all ranks)."""
+    from gran_petsc.equilibrium import Equilibrium
+    from gran_petsc.loading import Compaction
+    from gran_petsc.output import ResultWriter, prepare_dir
+    from gran_petsc.system import ParticleSystem
+
+    comm = MPI.COMM_WORLD
+    scene = scene_from_arg(scene_arg)
+    gopt.apply_scene(scene.solver)
+    gopt.apply_builtin()
+    out = Path(out).resolve()
+    bed = load_bed(scene, comm)
+    die = make_die(scene, bed)
+    walls, disp, names = make_walls(scene, die)
+    check_geometry(bed, walls, scene.particles["max_overlap"])
+    path = build_path(scene, bed, walls, disp, die)
+    first = prepare_dir(out, scene, comm, resume=resume, overwrite=overwrite)
+    mat_type = gopt.get_str("gran_mat_type")
+    if mat_type not in ("aij", "baij"):
+        raise UserError(f"-gran_mat_type {mat_type!r}: expected aij or baij")
+    system = ParticleSystem(comm, bed, scene.materials, walls, skin=gopt.get_real("gran_skin"),
+                            mat_type=mat_type)
+    if scene.model["contact"] != "hertz":
+        from gran_petsc.nonlocal_model import attach
+
+        attach(system, scene)
+    solver = Equilibrium(system)
+    writer = ResultWriter(out, system, scene, names, comm)
+    PETSc.Sys.Print(f"gran-petsc: {bed.n} particles on {comm.size} rank(s), "
+                    f"{len(walls)} walls, model {scene.model['contact']}, "
+                    f"solver {solver.method}; results in {out}")
+    if die is not None:
+        PETSc.Sys.Print(f"  die radius {die.radius} mm, rho {path.rho0:.4f} -> "
+                        f"{path.rho_final:.4f} in {path.steps} steps")
+    comp = Compaction(system, solver, path, writer, scene)
+    status = "failed"
+    try:
+        rows = comp.run(first_step=max(first, 0))
+        status = "complete"
+    finally:
+        writer.finish(status)
+    return rows

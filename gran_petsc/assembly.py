@@ -1,0 +1,114 @@
+"""Stiffness assembly into a PETSc matrix (AIJ with block size 3, or BAIJ).
+
+The pattern comes from the candidate list, so it is fixed between neighbor-list rebuilds;
+each Newton iteration only refills values (zeroEntries + setValuesCSR).  Rows are this rank's
+owned particles; columns are PETSc block indices, so no values go off-process.
+
+Pair block (paper Algorithm 2, physics.md):  K_aa = dP n n - (P/d)(I - n n),  K_ab = -K_aa.
+Wall block:  K = dP n n + P curv (I - n n - a a)  (curv = 1/r_perp inside a cylinder, 0 plane).
+Rattlers (particles without any force-carrying contact) have zero rows; their diagonal gets the
+mean contact stiffness so preconditioners stay defined.  Their gradient is zero, so this does
+not move them: it only "freezes" them for the step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from petsc4py import PETSc
+
+EYE = np.eye(3)
+
+
+def pair_blocks(s):
+    nn = s.n[:, :, None] * s.n[:, None, :]
+    return s.dP[:, None, None] * nn - (s.P / s.d)[:, None, None] * (EYE - nn)
+
+
+def wall_blocks(s):
+    nn = s.nw[:, :, None] * s.nw[:, None, :]
+    aa = s.axis_w[:, :, None] * s.axis_w[:, None, :]
+    return (s.dPw[:, None, None] * nn
+            + (s.Pw * s.curv_w)[:, None, None] * (EYE - nn - aa))
+
+
+class Stiffness:
+    def __init__(self, contacts, petsc_local, start, n_total, comm, mat_type="aij"):
+        c = contacts
+        no = c.n_owned
+        oa, ob = c.owned_a, c.owned_b
+        ia, ib = np.flatnonzero(oa), np.flatnonzero(ob)
+        own = np.arange(no)
+        # (row local, column petsc, source block, sign); source: pairs 0..m-1, walls m..
+        rows = np.concatenate([c.a[ia], c.a[ia], c.b[ib], c.b[ib], c.wp, own])
+        cols = np.concatenate([petsc_local[c.a[ia]], petsc_local[c.b[ia]],
+                               petsc_local[c.b[ib]], petsc_local[c.a[ib]],
+                               petsc_local[c.wp], petsc_local[own]])
+        keys = rows * n_total + cols
+        ukeys, inv = np.unique(keys, return_inverse=True)
+        self.n_blocks = len(ukeys)
+        brow = ukeys // n_total
+        bcol = ukeys % n_total
+        bptr = np.concatenate([[0], np.cumsum(np.bincount(brow, minlength=no))])
+        npair, nwall = len(ia) + len(ib), len(c.wp)
+        self.pos = inv[:2 * npair + nwall]
+        self.src = np.concatenate([ia, ia, ib, ib, c.m + np.arange(nwall)])
+        self.sign = np.concatenate([np.ones(len(ia)), -np.ones(len(ia)),
+                                    np.ones(len(ib)), -np.ones(len(ib)), np.ones(nwall)])
+        self.diag_pos = inv[2 * npair + nwall:]
+        # Scalar CSR (row-oriented 3x3 blocks): block j of block row i with q = j - ptr[i]
+        # holds V[j,k,l] at 9 ptr[i] + 3 k nb_i + 3 q + l.
+        nb = np.diff(bptr)
+        q = np.arange(self.n_blocks) - bptr[brow]
+        k = np.arange(3)[None, :, None]
+        l_ = np.arange(3)[None, None, :]
+        base = (9 * bptr[brow])[:, None, None]
+        dest = base + 3 * k * nb[brow][:, None, None] + 3 * q[:, None, None] + l_
+        self.perm = np.empty(9 * self.n_blocks, np.int64)
+        self.perm[dest.ravel()] = np.arange(9 * self.n_blocks)
+        sptr = (9 * bptr[:-1, None] + 3 * np.arange(3)[None, :] * nb[:, None]).ravel()
+        self.sptr = np.append(sptr, 9 * self.n_blocks).astype(PETSc.IntType)
+        scols = np.empty(9 * self.n_blocks, np.int64)
+        scols[dest.ravel()] = (3 * bcol[:, None, None] + np.zeros((1, 3, 1), int) + l_).ravel()
+        self.scols = scols.astype(PETSc.IntType)
+        self.bptr = bptr.astype(PETSc.IntType)
+        self.bcols = bcol.astype(PETSc.IntType)
+        self.mat_type = mat_type
+        size = ((3 * no, 3 * n_total), (3 * no, 3 * n_total))
+        if mat_type == "baij":
+            self.mat = PETSc.Mat().createBAIJ(size, 3, csr=(self.bptr, self.bcols), comm=comm)
+        else:
+            self.mat = PETSc.Mat().createAIJ(size, bsize=3, csr=(self.sptr, self.scols),
+                                             comm=comm)
+        self.mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        self.contacts = contacts
+
+    def blocks(self, s, rattler_k=0.0, shift=0.0):
+        """Block values [n_blocks, 3, 3] of K at contact state s."""
+        c = self.contacts
+        src = np.concatenate([pair_blocks(s), wall_blocks(s)])
+        contrib = (src[self.src] * self.sign[:, None, None]).reshape(-1, 9)
+        V = np.empty((self.n_blocks, 9))
+        for j in range(9):
+            V[:, j] = np.bincount(self.pos, contrib[:, j], minlength=self.n_blocks)
+        V = V.reshape(-1, 3, 3)
+        no = c.n_owned
+        active = (np.bincount(c.a[c.owned_a], s.P[c.owned_a] > 0, minlength=no)[:no]
+                  + np.bincount(c.b[c.owned_b], s.P[c.owned_b] > 0, minlength=no)[:no]
+                  + np.bincount(c.wp, s.Pw > 0, minlength=no)[:no])
+        add = shift * rattler_k + np.where(active == 0, rattler_k, 0.0)
+        V[self.diag_pos] += add[:, None, None] * EYE
+        return V
+
+    def assemble(self, s, rattler_k=0.0, shift=0.0, mat=None):
+        mat = mat or self.mat
+        vals = self.blocks(s, rattler_k, shift).reshape(-1)[self.perm]
+        mat.zeroEntries()
+        if self.mat_type == "baij":
+            mat.setValuesBlockedCSR(self.bptr, self.bcols, vals)
+        else:
+            mat.setValuesCSR(self.sptr, self.scols, vals)
+        mat.assemble()
+        return mat
+
+    def destroy(self):
+        self.mat.destroy()

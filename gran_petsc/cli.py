@@ -1,0 +1,142 @@
+"""Command line: ``gran-petsc <command> ... [PETSc options]`` (also ``python -m gran_petsc``).
+
+Our options are double-dash (--out); single-dash options (-snes_monitor, -ksp_type cg,
+-log_view, -gran_method ntr) go to the PETSc options database.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import traceback
+
+EXIT_USER, EXIT_SOLVER, EXIT_INTERNAL, EXIT_INTERRUPT = 2, 3, 4, 130
+
+EPILOG = """\
+PETSc options (single dash) are passed to PETSc, e.g.
+  -gran_method ntr   -gran_ftol 1e-8   -ksp_type cg -pc_type gamg   -snes_monitor   -log_view
+Run under MPI with: mpirun -n 2 gran-petsc run SCENE --out DIR
+Our own options: see README "Solver options" (or gran-petsc options)."""
+
+
+def split_argv(argv):
+    """Separate our arguments from PETSc's (single-dash options and their values)."""
+    ours, petsc = [], []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a.startswith("-") and not a.startswith("--") and a not in ("-h",) and len(a) > 1 \
+                and not _is_number(a):
+            petsc.append(a)
+            if i + 1 < len(argv) and (not argv[i + 1].startswith("-") or _is_number(argv[i + 1])):
+                petsc.append(argv[i + 1])
+                i += 1
+        else:
+            ours.append(a)
+        i += 1
+    return ours, petsc
+
+
+def _is_number(s):
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def make_parser():
+    p = argparse.ArgumentParser(
+        prog="gran-petsc", epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Static die compaction of elastic spheres (Hertz / nonlocal contact) "
+                    "on PETSc/MPI.")
+    p.add_argument("--debug", action="store_true", help="show tracebacks for every error")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    r = sub.add_parser("run", help="run a scene: load steps to the final state",
+                       epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    r.add_argument("scene", help="scene TOML file, or 'default' for the built-in scene")
+    r.add_argument("--out", required=True, help="result directory")
+    r.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last complete step")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace a previous result in --out")
+    r.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    sub.add_parser("options", help="list gran-petsc's own PETSc options")
+    sub.add_parser("scene-keys", help="print the scene key reference (markdown)")
+    return p
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ours, petsc_args = split_argv(argv)
+    parser = make_parser()
+    args = parser.parse_args(ours)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_USER
+    if args.command == "scene-keys":
+        from gran_petsc.scene import scene_reference
+
+        print(scene_reference())
+        return 0
+
+    import petsc4py
+
+    petsc4py.init([sys.argv[0]] + petsc_args)
+    from mpi4py import MPI
+
+    from gran_petsc.errors import SolverFailure, UserError
+
+    err_comm = MPI.COMM_WORLD.Dup()
+    try:
+        if args.command == "options":
+            from gran_petsc.options import reference
+
+            if MPI.COMM_WORLD.rank == 0:
+                print(reference())
+            return 0
+        if args.command == "run":
+            from gran_petsc import app
+
+            app.run(args.scene, args.out, resume=args.resume, overwrite=args.overwrite)
+            return 0
+    except UserError as e:
+        return _collective_exit(err_comm, f"gran-petsc: error: {e}", EXIT_USER, args.debug)
+    except SolverFailure as e:
+        return _collective_exit(err_comm, f"gran-petsc: solver failure: {e}", EXIT_SOLVER,
+                                args.debug)
+    except KeyboardInterrupt:
+        return _collective_exit(err_comm, "gran-petsc: interrupted; results hold the last "
+                                "complete step", EXIT_INTERRUPT, args.debug)
+    except Exception as e:  # a bug or an environment failure: never hang the other ranks
+        rank = MPI.COMM_WORLD.rank
+        sys.stderr.write(f"gran-petsc: internal error on rank {rank}: "
+                         f"{type(e).__name__}: {e}\n")
+        traceback.print_exc()
+        sys.stderr.flush()
+        if MPI.COMM_WORLD.size > 1:
+            MPI.COMM_WORLD.Abort(EXIT_INTERNAL)
+        return EXIT_INTERNAL
+    return 0
+
+
+def _collective_exit(comm, msg, code, debug, wait=5.0):
+    """Exit cleanly if every rank hit the same error; otherwise abort the whole job."""
+    from mpi4py import MPI
+
+    if debug:
+        traceback.print_exc()
+    if comm.size > 1:
+        req = comm.Ibarrier()
+        t0 = time.monotonic()
+        while not req.Test():
+            if time.monotonic() - t0 > wait:
+                sys.stderr.write(f"{msg} (rank {comm.rank})\n")
+                sys.stderr.flush()
+                MPI.COMM_WORLD.Abort(code)
+            time.sleep(0.01)
+    if comm.rank == 0:
+        sys.stderr.write(msg + "\n")
+        sys.stderr.flush()
+    return code

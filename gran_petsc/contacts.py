@@ -1,0 +1,119 @@
+"""Contact geometry and forces over the candidate list: gather, kernel, scatter.
+
+Conventions (physics.md): for a pair (a, b), n = (x_a - x_b)/|x_a - x_b| and the force on a is
++P n.  The solver's residual is the energy gradient g = -(contact forces), so its Jacobian is
+the paper's stiffness K (symmetric).  Wall contacts: force on the particle is +P n_w.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gran_petsc.laws import contact_radius, hertz_constant
+
+
+@dataclass
+class ContactState:
+    # particle-particle candidates [m]
+    n: np.ndarray
+    d: np.ndarray
+    gamma: np.ndarray
+    delta: np.ndarray
+    P: np.ndarray
+    dP: np.ndarray
+    # particle-wall candidates [k]
+    nw: np.ndarray
+    gamma_w: np.ndarray
+    delta_w: np.ndarray
+    curv_w: np.ndarray
+    axis_w: np.ndarray
+    Pw: np.ndarray
+    dPw: np.ndarray
+
+
+class Contacts:
+    """Static data of one neighbor list: who touches whom, Hertz constants, global weights."""
+
+    def __init__(self, nl, r_local, species_local, materials, n_owned, law):
+        self.nl, self.law, self.n_owned = nl, law, n_owned
+        self.a, self.b, self.wp, self.ww = nl.a, nl.b, nl.wp, nl.ww
+        E = np.array([m.E for m in materials])[species_local]
+        nu = np.array([m.nu for m in materials])[species_local]
+        self.r = r_local
+        self.E, self.nu = E, nu
+        a, b, p = self.a, self.b, self.wp
+        self.nH = hertz_constant(E[a], nu[a], r_local[a], E[b], nu[b], r_local[b])
+        self.nHw = hertz_constant(E[p], nu[p], r_local[p])
+        self.rstar = r_local[a] * r_local[b] / (r_local[a] + r_local[b])
+        self.owned_a = a < n_owned
+        self.owned_b = b < n_owned
+        # Cross-rank pairs live on both owners: half weight each in global sums.
+        self.weight = np.where(self.owned_a & self.owned_b, 1.0, 0.5)
+
+    @property
+    def m(self):
+        return len(self.a)
+
+    def geometry(self, x, walls):
+        """Pair and wall geometry at local positions x [n_local, 3]."""
+        dx = x[self.a] - x[self.b]
+        d = np.sqrt(np.einsum("ij,ij->i", dx, dx))
+        n = dx / d[:, None]
+        gamma = self.r[self.a] + self.r[self.b] - d
+        k = len(self.wp)
+        nw, gw, cw, aw = np.empty((k, 3)), np.empty(k), np.empty(k), np.empty((k, 3))
+        for w, wall in enumerate(walls):
+            sel = np.flatnonzero(self.ww == w)
+            if len(sel):
+                p = self.wp[sel]
+                gw[sel], nw[sel], cw[sel] = wall.contact(x[p], self.r[p])
+                aw[sel] = wall.axis
+        return n, d, gamma, nw, gw, cw, aw
+
+    def evaluate(self, x, walls, gnl=None, gnl_w=None) -> ContactState:
+        n, d, gamma, nw, gw, cw, aw = self.geometry(x, walls)
+        return self.forces(n, d, gamma, nw, gw, cw, aw, gnl, gnl_w)
+
+    def forces(self, n, d, gamma, nw, gw, cw, aw, gnl=None, gnl_w=None) -> ContactState:
+        delta = gamma if gnl is None else gamma + gnl
+        delta_w = gw if gnl_w is None else gw + gnl_w
+        P, dP = self.law(self.nH, delta)
+        Pw, dPw = self.law(self.nHw, delta_w)
+        return ContactState(n, d, gamma, delta, P, dP, nw, gw, delta_w, cw, aw, Pw, dPw)
+
+    # scatter ----------------------------------------------------------------------------
+    def gradient(self, s: ContactState) -> np.ndarray:
+        """Energy gradient (= minus net contact force) on owned particles [n_owned, 3]."""
+        no = self.n_owned
+        g = np.zeros((no, 3))
+        fa = s.P[:, None] * s.n
+        fw = s.Pw[:, None] * s.nw
+        oa, ob = self.owned_a, self.owned_b
+        for c in range(3):
+            g[:, c] = (np.bincount(self.b[ob], fa[ob, c], minlength=no)[:no]
+                       - np.bincount(self.a[oa], fa[oa, c], minlength=no)[:no]
+                       - np.bincount(self.wp, fw[:, c], minlength=no)[:no])
+        return g
+
+    def energy(self, s: ContactState) -> float:
+        """This rank's share of U = sum 2/5 P delta (frozen gamma_NL)."""
+        e = 0.4 * (np.dot(self.weight, s.P * np.maximum(s.delta, 0.0))
+                   + np.dot(s.Pw, np.maximum(s.delta_w, 0.0)))
+        return float(e)
+
+    def force_sums(self, s: ContactState):
+        """This rank's (sum of P, number of force-carrying contacts), pairs counted once."""
+        act, actw = s.P > 0, s.Pw > 0
+        return (float(np.dot(self.weight[act], s.P[act]) + s.Pw[actw].sum()),
+                float(self.weight[act].sum() + actw.sum()))
+
+    def wall_forces(self, s: ContactState, n_walls: int) -> np.ndarray:
+        """Force the particles exert on each wall [n_walls, 3] (this rank's share)."""
+        f = -s.Pw[:, None] * s.nw
+        return np.stack([np.bincount(self.ww, f[:, c], minlength=n_walls) for c in range(3)],
+                        axis=1)
+
+    def radius(self, s: ContactState):
+        return contact_radius(self.rstar, s.delta), contact_radius(self.r[self.wp], s.delta_w)

@@ -1,0 +1,164 @@
+"""Static equilibrium of the particle system at fixed walls: SNES or TAO on K s = -g.
+
+Methods (option -gran_method):
+  newtontr    SNES Newton trust region (PETSc 3.18: CG stops at the radius, then scales)
+  newtontrdc  SNES trust region with dogleg + Cauchy fallback
+  newtonls    SNES Newton with backtracking line search
+  ntr, nls    TAO Newton trust region / line search on the energy U, Steihaug CG (stcg)
+The residual is the energy gradient g = -(net contact force); its Jacobian is K.  Convergence
+is force balance (-gran_ftol): max_i |g_i| < ftol * mean contact force, checked by our own
+test for every method, so all methods stop at the same accuracy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from petsc4py import PETSc
+
+from gran_petsc import options as gopt
+
+METHODS = {
+    "newtontr": ("snes", {"snes_type": "newtontr", "ksp_type": "cg", "pc_type": "jacobi"}),
+    "newtontrdc": ("snes", {"snes_type": "newtontrdc", "ksp_type": "cg", "pc_type": "jacobi"}),
+    "newtonls": ("snes", {"snes_type": "newtonls", "snes_linesearch_type": "bt",
+                          "ksp_type": "cg", "pc_type": "jacobi"}),
+    "ntr": ("tao", {"tao_type": "ntr", "tao_ntr_ksp_type": "stcg", "tao_ntr_pc_type": "jacobi"}),
+    "nls": ("tao", {"tao_type": "nls", "tao_nls_ksp_type": "stcg", "tao_nls_pc_type": "jacobi"}),
+}
+COMMON = {"ksp_rtol": "1e-8", "ksp_max_it": "2000", "tao_ntr_ksp_rtol": "1e-8",
+          "tao_nls_ksp_rtol": "1e-8", "tao_ntr_ksp_max_it": "2000", "tao_nls_ksp_max_it": "2000"}
+
+SNES_DIVERGED = {v: k for k, v in vars(PETSc.SNES.ConvergedReason).items()
+                 if not k.startswith("_")}
+TAO_REASON = {v: k for k, v in vars(PETSc.TAO.Reason).items() if not k.startswith("_")}
+
+
+@dataclass
+class SolveResult:
+    converged: bool
+    reason: str
+    iterations: int
+    linear_iterations: int
+    residual: float
+
+
+class Equilibrium:
+    def __init__(self, system):
+        self.system = system
+        self.method = gopt.get_str("gran_method")
+        if self.method not in METHODS:
+            from gran_petsc.errors import UserError
+            raise UserError(f"-gran_method {self.method!r}: expected one of {', '.join(METHODS)}")
+        self.kind, defaults = METHODS[self.method]
+        for k, v in {**defaults, **COMMON}.items():
+            gopt.set_default(k, v)
+        self.ftol = gopt.get_real("gran_ftol")
+        self.max_it = gopt.get_int("gran_max_it")
+        self.shift = gopt.get_real("gran_shift")
+        self.monitor = gopt.get_bool("gran_monitor")
+        self.solver = None
+        self._lin_its = 0
+
+    # callbacks ----------------------------------------------------------------------
+    def _residual(self, _solver, X, G):
+        ev = self.system.evaluate(X)
+        G.setArray(ev.grad.ravel())
+
+    def _jacobian(self, _solver, X, J, P):
+        self.system.assemble(X, self.shift, mat=P)
+        if J != P:
+            J.assemble()
+
+    def _objgrad(self, _tao, X, G):
+        ev = self.system.evaluate(X)
+        G.setArray(ev.grad.ravel())
+        e = self.system.part.sum(self.system.contacts.energy(ev.state))
+        return e if ev.finite else np.inf
+
+    def _reason(self, it):
+        ev = self.system.evaluate(self.solver.getSolution())
+        res = ev.residual
+        if self.monitor:
+            PETSc.Sys.Print(f"    it {it:3d}  force residual {res:.3e}  "
+                            f"mean force {ev.f_mean:.3e} N")
+        if not np.isfinite(res):
+            return -1
+        if res < self.ftol:
+            return 1
+        if it >= self.max_it:
+            return -2
+        return 0
+
+    def _snes_test(self, snes, it, _norms):
+        r = self._reason(it)
+        return {0: 0, 1: PETSc.SNES.ConvergedReason.CONVERGED_FNORM_ABS,
+                -1: PETSc.SNES.ConvergedReason.DIVERGED_FNORM_NAN,
+                -2: PETSc.SNES.ConvergedReason.DIVERGED_MAX_IT}[r]
+
+    def _tao_test(self, tao):
+        r = self._reason(tao.getIterationNumber())
+        if r == 1:
+            tao.setConvergedReason(PETSc.TAO.Reason.CONVERGED_GATOL)
+        elif r == -1:
+            tao.setConvergedReason(PETSc.TAO.Reason.DIVERGED_NAN)
+        elif r == -2:
+            tao.setConvergedReason(PETSc.TAO.Reason.DIVERGED_MAXITS)
+
+    # setup ----------------------------------------------------------------------------
+    def _create(self):
+        comm = self.system.comm
+        if self.kind == "snes":
+            s = PETSc.SNES().create(comm=comm)
+            s.setFunction(self._residual, self.system.X.duplicate())
+            s.setConvergenceTest(self._snes_test)
+            s.setTolerances(max_it=self.max_it + 1)
+            s.setFromOptions()
+            # A failed inner solve is reported, not fatal: newtontr/ls cope with it.
+            s.setMaxLinearSolveFailures(10**6)
+        else:
+            s = PETSc.TAO().create(comm=comm)
+            s.setObjectiveGradient(self._objgrad, self.system.X.duplicate())
+            s.setConvergenceTest(self._tao_test)
+            s.setMaximumIterations(self.max_it + 1)
+            s.setFromOptions()
+        self.solver = s
+
+    def set_operators(self):
+        """Attach the current stiffness matrix (after a neighbor-list rebuild)."""
+        if self.solver is None:
+            self._create()
+        K = self.system.K.mat
+        if self.kind == "snes":
+            self.solver.setJacobian(self._jacobian, K, K)
+        else:
+            self.solver.setHessian(self._jacobian, K, K)
+
+    def solve(self) -> SolveResult:
+        self.set_operators()
+        X = self.system.X
+        if self.kind == "snes":
+            self.solver.solve(None, X)
+            code = self.solver.getConvergedReason()
+            its = self.solver.getIterationNumber()
+            lin = self.solver.getLinearSolveIterations()
+            reason = SNES_DIVERGED.get(code, str(code))
+            ok = code > 0
+        else:
+            self.solver.setSolution(X)
+            self.solver.solve()
+            code = self.solver.getConvergedReason()
+            its = self.solver.getIterationNumber()
+            lin = self.solver.getKSP().getTotalIterations() if hasattr(
+                self.solver.getKSP(), "getTotalIterations") else 0
+            reason = TAO_REASON.get(code, str(code))
+            ok = code > 0 and code == PETSc.TAO.Reason.CONVERGED_GATOL
+        ev = self.system.evaluate(X)
+        ok = ok and ev.residual < self.ftol
+        return SolveResult(bool(ok), reason, int(its), int(lin), ev.residual)
+
+    def destroy(self):
+        if self.solver is not None:
+            self.solver.destroy()
+            self.solver = None

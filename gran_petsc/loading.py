@@ -1,0 +1,167 @@
+"""Quasi-static load stepping: move the walls, predict, solve, cut failing increments, write.
+
+The load parameter lam runs from 0 (initial walls) to ``steps``.  With a [die], the upper
+punch is placed so that the relative density grows in equal increments from rho_0 (initial
+gap) to final_density; other walls move by lam/steps of their displacement.  Each step starts
+from the previous equilibrium scaled affinely with the punch (predictor).  A step that does
+not converge is retried from the last converged state with half the increment, up to
+-gran_max_cuts times; only converged states are ever written.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from petsc4py import PETSc
+
+from gran_petsc import observables
+from gran_petsc import options as gopt
+from gran_petsc.errors import SolverFailure
+
+STAGE_SOLVE = PETSc.Log.Stage("GranSolve")
+STAGE_OUTPUT = PETSc.Log.Stage("GranOutput")
+
+
+@dataclass
+class LoadPath:
+    """Wall positions as a function of the load parameter."""
+    walls0: list            # walls at lam = 0
+    displacement: list      # [n_walls] total displacement (generic walls)
+    steps: int
+    die: object = None      # walls.Die or None
+    solid_volume: float = 0.0
+    rho0: float = float("nan")
+    rho_final: float = float("nan")
+
+    def rho(self, lam):
+        if self.die is None:
+            return float("nan")
+        return self.rho0 + (self.rho_final - self.rho0) * lam / self.steps
+
+    def height(self, lam):
+        if self.die is None:
+            return float("nan")
+        return self.die.height_for(self.solid_volume, self.rho(lam))
+
+    def walls(self, lam):
+        out = [w.moved(np.asarray(d) * (lam / self.steps))
+               for w, d in zip(self.walls0, self.displacement)]
+        if self.die is not None:
+            out[1] = self.walls0[1].moved([0.0, 0.0, self.height(lam) - self.die.height0])
+        return out
+
+
+class Compaction:
+    def __init__(self, system, solver, path: LoadPath, writer, scene, log=PETSc.Sys.Print):
+        self.system, self.solver, self.path = system, solver, path
+        self.writer, self.scene, self.log = writer, scene, log
+        self.max_cuts = gopt.get_int("gran_max_cuts")
+        self.eps_tol = scene.output["eps_tol"]
+        self.gap = scene.output["gap"] * system.r_mean
+        self.every = scene.output["every"]
+
+    # one equilibrium at fixed walls -------------------------------------------------------
+    def _solve_here(self):
+        res = None
+        for _ in range(5):
+            res = self.solver.solve()
+            if not self.system.any_stale():
+                break
+            self.system.rebuild()   # particles left the skin: recheck with a fresh list
+        return res
+
+    def _place(self, lam_from, lam_to):
+        """Move walls to lam_to and predict positions (affine with the punch)."""
+        sysm = self.system
+        if self.path.die is not None and lam_to != lam_from:
+            zb = self.path.die.bottom
+            scale = self.path.height(lam_to) / self.path.height(lam_from)
+            x = sysm.X.getArray().reshape(-1, 3)
+            x[:, 2] = zb + (x[:, 2] - zb) * scale
+        sysm.set_walls(self.path.walls(lam_to))
+        sysm.rebuild()
+
+    def advance(self, step, lam_from, lam_to):
+        """Converge at lam_to starting from the converged state at lam_from."""
+        lam, inc, cuts, its = lam_from, lam_to - lam_from, 0, 0
+        saved = self.system.X.duplicate()
+        while True:
+            trial = lam_to if inc == 0 else min(lam + inc, lam_to)
+            self.system.X.copy(saved)
+            self._place(lam, trial)
+            res = self._solve_here()
+            its += res.iterations
+            if res.converged:
+                lam = trial
+                if lam >= lam_to:
+                    saved.destroy()
+                    return res, its, cuts
+                continue
+            saved.copy(self.system.X)
+            cuts += 1
+            if cuts > self.max_cuts or inc == 0:
+                self.system.set_walls(self.path.walls(lam))
+                self.system.rebuild()
+                saved.destroy()
+                raise SolverFailure(
+                    f"load step {step} did not converge after {cuts - 1} increment cuts "
+                    f"(rho {self.path.rho(trial):.6g}, force residual {res.residual:.3e} > "
+                    f"tolerance, {self.solver.method}: {res.reason}); converged steps are "
+                    f"kept, last complete step {step - 1}")
+            inc *= 0.5
+            self.log(f"  step {step}: {self.solver.method} {res.reason} (residual "
+                     f"{res.residual:.2e}); retrying with increment 1/{2**cuts}")
+
+    # measurement and output ---------------------------------------------------------------
+    def measure(self, step, lam, res, its, seconds):
+        sysm = self.system
+        ev = sysm.evaluate()
+        wf = sysm.wall_forces(ev)
+        z_mean, _ = observables.coordination(sysm, ev, self.eps_tol, self.gap)
+        n_pp, n_pw = observables.contact_counts(sysm, ev)
+        row = {"step": step, "rho": self.path.rho(lam), "z_mean": z_mean, "n_pp": n_pp,
+               "n_pw": n_pw, "newton_its": its, "residual": res.residual, "seconds": seconds}
+        if self.path.die is not None:
+            row["p_top"], row["p_bottom"], row["p_wall"] = observables.die_pressures(
+                sysm, ev, wf, self.path.die, self.path.height(lam))
+        return ev, wf, row
+
+    def progress(self, row, cuts):
+        def f(key, fmt):
+            v = row.get(key)
+            return "—" if v is None or v != v else format(v, fmt)
+        self.log(f"step {row['step']:4d}/{self.path.steps}  rho {f('rho', '.4f')}  "
+                 f"p_top {f('p_top', '.4g')}  p_bot {f('p_bottom', '.4g')}  "
+                 f"p_wall {f('p_wall', '.4g')} MPa  Z {f('z_mean', '.3f')}  "
+                 f"contacts {row['n_pp']}+{row['n_pw']}  its {row['newton_its']}"
+                 + (f" ({cuts} cuts)" if cuts else "")
+                 + f"  res {row['residual']:.1e}  {row['seconds']:.1f} s")
+
+    def record(self, step, lam, res, its, cuts, seconds):
+        ev, wf, row = self.measure(step, lam, res, its, seconds)
+        STAGE_OUTPUT.push()
+        keep = step % self.every == 0 or step == self.path.steps
+        points = np.array([w.point for w in self.system.walls])
+        nl = self.system.nonlocal_model
+        gnl = (nl.gamma_nl, nl.gamma_nl_w) if nl is not None else (None, None)
+        self.writer.write_step(step, {"rho": row["rho"], "lam": lam}, ev, wf, points,
+                               *gnl, keep=keep)
+        self.writer.append_summary(row)
+        STAGE_OUTPUT.pop()
+        self.progress(row, cuts)
+        return row
+
+    def run(self, first_step=0):
+        rows = []
+        for step in range(first_step, self.path.steps + 1):
+            t0 = time.perf_counter()
+            STAGE_SOLVE.push()
+            try:
+                lam_from = max(step - 1, 0)
+                res, its, cuts = self.advance(step, lam_from, step)
+            finally:
+                STAGE_SOLVE.pop()
+            rows.append(self.record(step, step, res, its, cuts, time.perf_counter() - t0))
+        return rows

@@ -1,0 +1,71 @@
+"""Contact detection: a Verlet list of candidate pairs and wall contacts, with a skin.
+
+Candidates are every pair (at least one endpoint owned by this rank) closer than
+R_i + R_j + margin, and every owned particle within margin of a wall.  The list stays valid
+while no particle has moved more than margin/2 since it was built.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass
+class NeighborList:
+    a: np.ndarray      # [m] local index, petsc(a) < petsc(b): the same pair on every rank
+    b: np.ndarray      # [m]
+    wp: np.ndarray     # [k] owned local index of a wall candidate
+    ww: np.ndarray     # [k] wall index
+    x_ref: np.ndarray  # [n_owned, 3] owned positions at build time
+    margin: float
+
+    def moved_too_far(self, x_owned: np.ndarray) -> bool:
+        """True when some owned particle moved more than margin/2 since the build."""
+        if len(x_owned) == 0:
+            return False
+        d2 = np.einsum("ij,ij->i", x_owned - self.x_ref, x_owned - self.x_ref)
+        return bool(d2.max() > 0.25 * self.margin**2)
+
+
+def find_pairs(x, r, petsc, n_owned, margin):
+    """Candidate pairs among local particles x [n,3]; ghost-ghost pairs are dropped."""
+    if len(x) < 2:
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    tree = cKDTree(x)
+    reach = (2.0 * r.max() + margin) * (1.0 + 1e-12)
+    pairs = tree.query_pairs(reach, output_type="ndarray")
+    a, b = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
+    keep = (a < n_owned) | (b < n_owned)
+    a, b = a[keep], b[keep]
+    swap = petsc[a] > petsc[b]
+    a, b = np.where(swap, b, a), np.where(swap, a, b)
+    # Exact test in a rank-independent order of operations, so both owners of a cross-rank
+    # pair agree on whether it is a candidate.
+    dx = x[a] - x[b]
+    d2 = dx[:, 0] * dx[:, 0] + dx[:, 1] * dx[:, 1] + dx[:, 2] * dx[:, 2]
+    lim = r[a] + r[b] + margin
+    keep = d2 < lim * lim
+    a, b = a[keep], b[keep]
+    order = np.lexsort((petsc[b], petsc[a]))
+    return a[order], b[order]
+
+
+def find_wall_candidates(x_owned, r_owned, walls, margin):
+    wp, ww = [], []
+    for w, wall in enumerate(walls):
+        gamma = wall.contact(x_owned, r_owned)[0]
+        idx = np.flatnonzero(gamma > -margin)
+        wp.append(idx)
+        ww.append(np.full(len(idx), w, np.int64))
+    if not wp:
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    return np.concatenate(wp).astype(np.int64), np.concatenate(ww)
+
+
+def build(x_local, r_local, petsc_local, n_owned, walls, margin) -> NeighborList:
+    a, b = find_pairs(x_local, r_local, petsc_local, n_owned, margin)
+    wp, ww = find_wall_candidates(x_local[:n_owned], r_local[:n_owned], walls, margin)
+    return NeighborList(a, b, wp, ww, x_local[:n_owned].copy(), margin)

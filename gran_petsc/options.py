@@ -1,0 +1,71 @@
+"""The PETSc options database is the one configuration path for solver knobs.
+
+Precedence: command line > scene [solver] > built-in defaults.  Both scene values and our
+defaults are inserted only where the user did not set the option, before setFromOptions().
+"""
+
+from __future__ import annotations
+
+from petsc4py import PETSc
+
+# Our own options (prefix gran_), with built-in defaults and meaning.
+GRAN_OPTIONS = {
+    "gran_method": ("newtontr", "equilibrium solver: newtontr, newtontrdc, newtonls (SNES), "
+                    "ntr, nls (TAO, Steihaug CG)"),
+    "gran_ftol": ("1e-6", "converged when max |net force on a particle| < ftol x mean contact "
+                  "force"),
+    "gran_max_it": ("60", "Newton iterations per solve attempt"),
+    "gran_max_cuts": ("6", "halvings of a failing load increment before the run stops"),
+    "gran_skin": ("0.2", "Verlet skin, in mean radii"),
+    "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),
+    "gran_mat_type": ("aij", "stiffness matrix: aij (block size 3) or baij"),
+    "gran_monitor": (None, "print the force-balance residual at every Newton iteration"),
+    "gran_nl_max_sweeps": ("200", "max gamma_NL fixed-point sweeps per evaluation"),
+    "gran_nl_method": ("anderson", "gamma_NL fixed point: picard or anderson"),
+    "gran_nl_anderson_m": ("5", "Anderson history length"),
+}
+
+SCENE_TO_OPTION = {"method": "gran_method", "tolerance": "gran_ftol",
+                   "max_iterations": "gran_max_it", "max_cuts": "gran_max_cuts"}
+
+
+def set_default(name: str, value) -> None:
+    opts = PETSc.Options()
+    if value is not None and not opts.hasName(name):
+        opts.setValue(name, str(value))
+
+
+def apply_scene(solver: dict) -> None:
+    """Scene [solver] keys and its raw petsc table become option defaults."""
+    for key, name in SCENE_TO_OPTION.items():
+        set_default(name, solver.get(key))
+    for name, value in solver.get("petsc", {}).items():
+        set_default(name, value)
+
+
+def apply_builtin() -> None:
+    for name, (value, _doc) in GRAN_OPTIONS.items():
+        set_default(name, value)
+
+
+def get_str(name):
+    return PETSc.Options().getString(name, GRAN_OPTIONS[name][0])
+
+
+def get_real(name):
+    return PETSc.Options().getReal(name, float(GRAN_OPTIONS[name][0]))
+
+
+def get_int(name):
+    return PETSc.Options().getInt(name, int(GRAN_OPTIONS[name][0]))
+
+
+def get_bool(name):
+    return PETSc.Options().getBool(name, False)
+
+
+def reference() -> str:
+    lines = ["| option | default | meaning |", "|---|---|---|"]
+    for name, (value, doc) in GRAN_OPTIONS.items():
+        lines.append(f"| `-{name}` | {value if value is not None else '(off)'} | {doc} |")
+    return "\n".join(lines)

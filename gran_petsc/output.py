@@ -1,0 +1,276 @@
+"""Result directory: summary.csv, results.h5 (+ one HDF5 file per step), checkpoint.
+
+Layout (README "Output"):
+  scene.toml        copy of the scene that produced the run
+  run.json          scene hash, version, ranks, status
+  summary.csv       one row per converged load step (fsync'd after each row)
+  results.h5        static data + /steps/<k> -> external link to steps/step_<k>.h5:/
+  steps/step_<k>.h5 /particles/x, /walls/{force,point}, /contacts/{i,j,force,overlap,gamma_nl,
+                    radius}; attrs step, rho, complete
+  checkpoint.h5     the last converged state (positions, gamma_NL), for --resume
+
+Crash safety: every file is written under a temporary name and renamed into place only when
+complete, so a kill at any moment leaves only complete steps readable.  Each rank writes its
+own slab of a step file (h5py "mpio" under mpirun); particle rows are first moved to the rank
+whose gid block holds them, so nothing is gathered on one rank.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from gran_petsc import __version__
+from gran_petsc.errors import UserError
+
+SUMMARY_COLUMNS = ["step", "rho", "p_top", "p_bottom", "p_wall", "z_mean", "n_pp", "n_pw",
+                   "newton_its", "residual", "seconds"]
+OUR_FILES = ["scene.toml", "run.json", "summary.csv", "results.h5", "results.xdmf",
+             "checkpoint.h5", "steps", "figures", "log.txt"]
+
+
+def _h5():
+    import h5py
+
+    return h5py
+
+
+def _fsync_dir(path: Path):
+    try:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+
+
+def _fmt(v):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return ""
+    if isinstance(v, float):
+        return f"{v:.10g}"
+    return str(v)
+
+
+def prepare_dir(out: Path, scene, comm, resume=False, overwrite=False) -> int:
+    """Check/create the output directory on rank 0; returns the first step to compute.
+
+    A directory holding another run is refused (never touched) unless --overwrite.
+    """
+    msg, first = None, 0
+    if comm.rank == 0:
+        try:
+            first = _prepare(out, scene, resume, overwrite)
+        except UserError as e:
+            msg = str(e)
+    msg, first = comm.bcast((msg, first), root=0)
+    if msg:
+        raise UserError(msg)
+    return first
+
+
+def _prepare(out: Path, scene, resume, overwrite) -> int:
+    run_json = out / "run.json"
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a directory")
+    if resume:
+        if not run_json.exists():
+            raise UserError(f"--resume: {out} holds no run (no run.json)")
+        meta = json.loads(run_json.read_text())
+        if meta.get("scene_hash") != scene.hash:
+            raise UserError(f"--resume: {out} was produced by a different scene "
+                            f"(hash {meta.get('scene_hash')} != {scene.hash}); "
+                            "use the original scene or a new --out")
+        return -1  # decided by the caller from the checkpoint
+    if out.exists() and any(out.iterdir()):
+        ours = [p for p in out.iterdir() if p.name in OUR_FILES]
+        if not overwrite:
+            raise UserError(f"--out {out}: directory already holds "
+                            + ("a run" if ours else "other files")
+                            + "; use --overwrite to replace it, --resume to continue it, or "
+                              "another --out")
+        if not run_json.exists() and not ours:
+            raise UserError(f"--out {out}: not a gran-petsc result directory; refusing to "
+                            "overwrite other files")
+        for p in ours:
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+        for p in out.glob(".*.tmp"):
+            p.unlink()
+    try:
+        (out / "steps").mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test.tmp"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as e:
+        raise UserError(f"--out {out}: cannot write there: {e.strerror}") from None
+    (out / "scene.toml").write_text(scene.text)
+    run_json.write_text(json.dumps({"scene_hash": scene.hash, "version": __version__,
+                                    "status": "running"}, indent=1))
+    return 0
+
+
+class ResultWriter:
+    def __init__(self, out: Path, system, scene, wall_names, comm):
+        self.out, self.system, self.comm = out, system, comm
+        self.scene = scene
+        self.wall_names = wall_names
+        self.every = scene.output["every"]
+        self.write_contacts = scene.output["contacts"]
+        self.written = []       # steps with a step file
+        h5py = _h5()
+        if comm.size == 1:
+            self.mode = "serial"
+        elif h5py.get_config().mpi:
+            self.mode = "mpio"
+        else:
+            self.mode = "gather"
+        if comm.rank == 0 and not (out / "summary.csv").exists():
+            with open(out / "summary.csv", "w", newline="") as fh:
+                csv.writer(fh).writerow(SUMMARY_COLUMNS)
+
+    # summary --------------------------------------------------------------------------
+    def append_summary(self, row: dict):
+        if self.comm.rank != 0:
+            return
+        with open(self.out / "summary.csv", "a", newline="") as fh:
+            csv.writer(fh).writerow([_fmt(row.get(c)) for c in SUMMARY_COLUMNS])
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    # frames -----------------------------------------------------------------------------
+    def _open(self, path):
+        h5py = _h5()
+        if self.mode == "mpio":
+            return h5py.File(path, "w", driver="mpio", comm=self.comm)
+        return h5py.File(path, "w") if self.comm.rank == 0 else None
+
+    def _write_frame(self, path: Path, attrs: dict, blocked: dict, segments: dict, small: dict):
+        """Write one HDF5 file collectively.
+
+        blocked: name -> this rank's gid-block rows (global rows = n particles);
+        segments: name -> this rank's rows, concatenated over ranks in rank order;
+        small: name -> identical array on every rank (written once).
+        """
+        comm = self.comm
+        if self.mode == "gather":
+            blocked = {k: _gather_cat(comm, v) for k, v in blocked.items()}
+            segments = {k: _gather_cat(comm, v) for k, v in segments.items()}
+        tmp = path.with_name("." + path.name + ".tmp")
+        f = self._open(tmp)
+        lo_b = self.system.part.gid_block()[0] if self.mode == "mpio" else 0
+        for name, v in blocked.items():
+            n = self.system.part.n_total
+            if f is not None:
+                d = f.create_dataset(name, (n,) + v.shape[1:], v.dtype)
+                if len(v):
+                    d[lo_b:lo_b + len(v)] = v
+        for name, v in segments.items():
+            if self.mode == "mpio":
+                counts = comm.allgather(len(v))
+                off, tot = sum(counts[:comm.rank]), sum(counts)
+            else:
+                off, tot = 0, len(v)
+            if f is not None:
+                d = f.create_dataset(name, (tot,) + v.shape[1:], v.dtype)
+                if len(v):
+                    d[off:off + len(v)] = v
+        if f is not None:
+            for name, v in small.items():
+                f.create_dataset(name, data=v)
+            for k, v in attrs.items():
+                f.attrs[k] = v
+            f.attrs["complete"] = 1
+            f.close()
+        comm.Barrier()
+        if comm.rank == 0:
+            os.replace(tmp, path)
+            _fsync_dir(path.parent)
+        comm.Barrier()
+
+    def step_data(self, ev, gnl_pp=None, gnl_pw=None):
+        """Per-rank arrays of one equilibrium state (particles blocked by gid, contacts own)."""
+        s, c = ev.state, self.system.contacts
+        part = self.system.part
+        x_block = part.to_gid_blocks(ev.x[:self.system.n_owned])
+        gid = self.system.halo.gid
+        # A pair is written by the owner of its lower-PETSc endpoint (a), exactly once.
+        pp = (s.P > 0) & c.owned_a
+        pw = s.Pw > 0
+        a_pp, a_pw = c.radius(s)
+        gnl = np.zeros(c.m) if gnl_pp is None else gnl_pp
+        gnlw = np.zeros(len(c.wp)) if gnl_pw is None else gnl_pw
+        contacts = {
+            "contacts/i": np.concatenate([gid[c.a[pp]], gid[c.wp[pw]]]).astype(np.int64),
+            "contacts/j": np.concatenate([gid[c.b[pp]], -1 - c.ww[pw]]).astype(np.int64),
+            "contacts/force": np.concatenate([s.P[pp], s.Pw[pw]]),
+            "contacts/overlap": np.concatenate([s.gamma[pp], s.gamma_w[pw]]),
+            "contacts/gamma_nl": np.concatenate([gnl[pp], gnlw[pw]]),
+            "contacts/radius": np.concatenate([a_pp[pp], a_pw[pw]]),
+        }
+        return x_block, contacts
+
+    def write_step(self, step: int, attrs: dict, ev, wall_forces, wall_points,
+                   gnl_pp=None, gnl_pw=None, keep=True):
+        x_block, contacts = self.step_data(ev, gnl_pp, gnl_pw)
+        small = {"walls/force": wall_forces, "walls/point": wall_points}
+        attrs = {**attrs, "step": step, "scene_hash": self.scene.hash}
+        self._write_frame(self.out / "checkpoint.h5", attrs, {"particles/x": x_block},
+                          {k: v for k, v in contacts.items()
+                           if k in ("contacts/i", "contacts/j", "contacts/gamma_nl")}, {})
+        if keep:
+            if not self.write_contacts:
+                contacts = {}
+            name = f"step_{step:06d}.h5"
+            self._write_frame(self.out / "steps" / name, attrs, {"particles/x": x_block},
+                              contacts, small)
+            self.written.append(step)
+            self._write_master()
+
+    def _write_master(self):
+        if self.comm.rank != 0:
+            return
+        h5py = _h5()
+        path = self.out / "results.h5"
+        tmp = self.out / ".results.h5.tmp"
+        sysm = self.system
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = "gran-petsc results"
+            f.attrs["version"] = __version__
+            f.attrs["scene_hash"] = self.scene.hash
+            f.attrs["scene"] = self.scene.text
+            f.attrs["n_particles"] = sysm.part.n_total
+            g = f.create_group("particles")
+            g["radius"] = sysm.r[sysm.part.petsc_of_gid]
+            g["species"] = sysm.species[sysm.part.petsc_of_gid]
+            w = f.create_group("walls")
+            w.attrs["names"] = self.wall_names
+            w.attrs["types"] = [wl.kind for wl in sysm.walls]
+            steps = f.create_group("steps")
+            for k in self.written:
+                steps[str(k)] = h5py.ExternalLink(f"steps/step_{k:06d}.h5", "/")
+        os.replace(tmp, path)
+        _fsync_dir(self.out)
+
+    def finish(self, status: str):
+        if self.comm.rank == 0:
+            p = self.out / "run.json"
+            meta = json.loads(p.read_text()) if p.exists() else {}
+            meta["status"] = status
+            tmp = self.out / ".run.json.tmp"
+            tmp.write_text(json.dumps(meta, indent=1))
+            os.replace(tmp, p)
+
+
+def _gather_cat(comm, v):
+    parts = comm.gather(v, root=0)
+    if comm.rank == 0:
+        return np.concatenate(parts) if parts else v
+    return v[:0]

@@ -1,0 +1,151 @@
+"""The distributed particle system: partition + halo + candidate list + contacts + stiffness.
+
+Holds the global position Vec X (PETSc order, 3 dofs per particle) and evaluates, for any X,
+the contact state, the energy gradient on owned particles and the global force statistics.
+The evaluation is cached by position so residual, Jacobian and convergence test at the same
+iterate share one contact computation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from petsc4py import PETSc
+
+from gran_petsc import neighbors
+from gran_petsc.assembly import Stiffness
+from gran_petsc.contacts import Contacts, ContactState
+from gran_petsc.laws import get_law
+from gran_petsc.parallel import Halo, Partition
+
+EV_DETECT = PETSc.Log.Event("GranContactDetect")
+EV_CONTACT = PETSc.Log.Event("GranContactEval")
+EV_ASSEMBLY = PETSc.Log.Event("GranAssembly")
+
+
+@dataclass
+class Evaluation:
+    x: np.ndarray          # [n_local, 3]
+    state: ContactState
+    grad: np.ndarray       # [n_owned, 3]
+    f_mean: float          # mean force over force-carrying contacts (global)
+    n_active: float        # number of force-carrying contacts (global)
+    g_max: float           # max |net force| on a particle (global)
+    finite: bool
+
+    @property
+    def residual(self) -> float:
+        """Force balance: max |net force on a particle| / mean contact force."""
+        if not self.finite:
+            return float("nan")
+        if self.f_mean > 0:
+            return self.g_max / self.f_mean
+        return 0.0 if self.g_max == 0 else float("inf")
+
+
+class ParticleSystem:
+    def __init__(self, comm, bed, materials, walls, law="hertz", skin=0.2, mat_type="aij"):
+        self.comm = comm
+        self.part = part = Partition(comm, bed.x)
+        p = part.gid_of_petsc
+        self.r = bed.r[p]
+        self.species = bed.species[p]
+        self.materials = materials
+        self.walls = list(walls)
+        self.law = get_law(law)
+        self.r_mean = float(np.mean(bed.r))
+        self.margin = skin * self.r_mean
+        self.mat_type = mat_type
+        self.X = part.create_vec()
+        self.X.setArray(bed.x[part.owned_gid].ravel())
+        self.nonlocal_model = None   # set by the nonlocal formulation
+        self.halo = self.contacts = self.K = None
+        self._cache = []
+        self.stale = False
+
+    # layout ---------------------------------------------------------------------------
+    @property
+    def n_owned(self):
+        return self.part.n_owned
+
+    def x_owned(self, X=None) -> np.ndarray:
+        return (self.X if X is None else X).getArray(readonly=True).reshape(-1, 3)
+
+    def set_walls(self, walls):
+        self.walls = list(walls)
+        self._cache = []
+
+    def rebuild(self):
+        """New halo, candidate list, contacts and matrix pattern at the current X."""
+        EV_DETECT.begin()
+        if self.halo is not None:
+            self.halo.destroy()
+        if self.K is not None:
+            self.K.destroy()
+        width = 2.0 * float(self.r.max()) + self.margin
+        self.halo = Halo(self.part, self.x_owned(), width)
+        x = self.halo.gather(self.X)
+        rl = self.r[self.halo.petsc]
+        nl = neighbors.build(x, rl, self.halo.petsc, self.n_owned, self.walls, self.margin)
+        self.contacts = Contacts(nl, rl, self.species[self.halo.petsc], self.materials,
+                                 self.n_owned, self.law)
+        self.K = Stiffness(self.contacts, self.halo.petsc, self.part.start, self.part.n_total,
+                           self.comm, self.mat_type)
+        self._cache = []
+        self.stale = False
+        if self.nonlocal_model is not None:
+            self.nonlocal_model.rebuild(self)
+        EV_DETECT.end()
+
+    # evaluation -------------------------------------------------------------------------
+    def evaluate(self, X=None) -> Evaluation:
+        X = self.X if X is None else X
+        x = self.halo.gather(X)
+        for ev in self._cache:
+            if np.array_equal(ev.x, x):
+                return ev
+        EV_CONTACT.begin()
+        c = self.contacts
+        geom = c.geometry(x, self.walls)
+        if self.nonlocal_model is not None:
+            gnl, gnl_w = self.nonlocal_model.solve(self, x, geom)
+            state = c.forces(*geom, gnl, gnl_w)
+        else:
+            state = c.forces(*geom)
+        grad = c.gradient(state)
+        fsum, cnt = c.force_sums(state)
+        gmax = float(np.sqrt(np.einsum("ij,ij->i", grad, grad).max())) if len(grad) else 0.0
+        finite = bool(np.isfinite(gmax) and np.isfinite(fsum))
+        sums = self.part.sum_array([fsum, cnt, 0.0 if finite else 1.0])
+        gmax = self.part.max(gmax if np.isfinite(gmax) else np.inf)
+        ev = Evaluation(x, state, grad, sums[0] / sums[1] if sums[1] else 0.0, sums[1], gmax,
+                        sums[2] == 0)
+        self.stale = self.stale or c.nl.moved_too_far(x[:self.n_owned])
+        self._cache = ([ev] + self._cache)[:2]
+        EV_CONTACT.end()
+        return ev
+
+    def mean_stiffness(self, ev: Evaluation) -> float:
+        s = ev.state
+        act, actw = s.P > 0, s.Pw > 0
+        tot = self.part.sum_array([np.dot(self.contacts.weight[act], s.dP[act])
+                                   + s.dPw[actw].sum(), ev.n_active])
+        return tot[0] / tot[1] if tot[1] else 1.0
+
+    def assemble(self, X, shift=0.0, mat=None):
+        ev = self.evaluate(X)
+        EV_ASSEMBLY.begin()
+        k = self.mean_stiffness(ev)
+        m = self.K.assemble(ev.state, rattler_k=k, shift=shift, mat=mat)
+        EV_ASSEMBLY.end()
+        return m
+
+    def energy(self, X=None) -> float:
+        return self.part.sum(self.contacts.energy(self.evaluate(X).state))
+
+    def wall_forces(self, ev: Evaluation) -> np.ndarray:
+        return self.part.sum_array(self.contacts.wall_forces(ev.state, len(self.walls)))
+
+    def any_stale(self) -> bool:
+        return self.part.any(self.stale)
