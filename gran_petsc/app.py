@@ -78,7 +78,8 @@ def check_geometry(bed, walls, max_overlap, line_offset=2):
         if bad.any():
             k = int(np.argmax(bad))
             raise UserError(f"particle {k} (bed row {k + line_offset}) overlaps wall {w.name!r} "
-                            f"by {gamma[k] / bed.r[k]:.3g} of its radius (limit {max_overlap})")
+                            f"by {gamma[k] / bed.r[k]:.3g} of its radius (limit max_overlap = "
+                            f"{max_overlap})")
     from scipy.spatial import cKDTree
 
     pairs = cKDTree(bed.x).query_pairs(2 * bed.r.max(), output_type="ndarray")
@@ -91,7 +92,7 @@ def check_geometry(bed, walls, max_overlap, line_offset=2):
             k = int(np.argmax(rel))
             raise UserError(f"particles {i[k]} and {j[k]} (bed rows {i[k] + line_offset}, "
                             f"{j[k] + line_offset}) overlap by {rel[k]:.3g} of the smaller "
-                            f"radius (limit {max_overlap}); is the bed in mm?")
+                            f"radius (limit max_overlap = {max_overlap}); is the bed in mm?")
 
 
 def build_path(scene, bed, walls, disp, die):

@@ -101,12 +101,13 @@ class Stiffness:
 
     def assemble(self, s, rattler_k=0.0, shift=0.0, mat=None):
         mat = mat or self.mat
-        vals = self.blocks(s, rattler_k, shift).reshape(-1)[self.perm]
+        V = self.blocks(s, rattler_k, shift).reshape(-1)
         mat.zeroEntries()
         if self.mat_type == "baij":
-            mat.setValuesBlockedCSR(self.bptr, self.bcols, vals)
+            # petsc4py passes each block row's blocks one after another, 3x3 row-major each
+            mat.setValuesBlockedCSR(self.bptr, self.bcols, V)
         else:
-            mat.setValuesCSR(self.sptr, self.scols, vals)
+            mat.setValuesCSR(self.sptr, self.scols, V[self.perm])
         mat.assemble()
         return mat
 

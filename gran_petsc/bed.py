@@ -13,9 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from gran_petsc.errors import UserError
+from gran_petsc.scene import MAX_PARTICLES
 
-# Largest bed we accept: ~100 bytes/particle of replicated static data plus solver state.
-MAX_PARTICLES = 20_000_000
 
 
 @dataclass

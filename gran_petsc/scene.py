@@ -68,6 +68,15 @@ def pos_int(v):
     return v
 
 
+MAX_PARTICLES = 20_000_000  # replicated per-particle data must fit in memory on every rank
+
+
+def particle_count(v):
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 < v <= MAX_PARTICLES:
+        raise ValueError(f"an integer in 1..{MAX_PARTICLES}")
+    return v
+
+
 def nonneg_int(v):
     if isinstance(v, bool) or not isinstance(v, int) or v < 0:
         raise ValueError("an integer >= 0")
@@ -151,7 +160,7 @@ SCHEMA: dict[str, list[tuple[str, object, object, str]]] = {
          "Relative to the scene file."),
         ("generator", choice("ballistic"), None, "Generate the bed instead of reading a file: "
          "ballistic deposition with restructuring (needs [die])."),
-        ("count", pos_int, None, "generator: number of spheres."),
+        ("count", particle_count, None, "generator: number of spheres."),
         ("radius", positive, None, "generator: (median) sphere radius (mm)."),
         ("distribution", choice("mono", "uniform", "lognormal"), "mono",
          "generator: radius distribution."),

@@ -1,0 +1,63 @@
+"""Malformed scenes and bed files: non-zero exit, one clear message, no traceback, and an
+existing output directory left untouched (corpus in tests/bad_inputs/)."""
+
+import shutil
+from pathlib import Path
+
+import pytest
+from conftest import gran
+
+CORPUS = Path(__file__).parent / "bad_inputs"
+CASES = sorted(CORPUS.glob("*.toml"))
+
+
+def expected(path):
+    first = path.read_text().splitlines()[0]
+    assert first.startswith("# expect: ")
+    return first[len("# expect: "):]
+
+
+def test_corpus_is_large_enough():
+    assert len(CASES) >= 25
+
+
+@pytest.mark.parametrize("scene", CASES, ids=[p.stem for p in CASES])
+def test_bad_scene_fails_cleanly(tmp_path, scene):
+    work = tmp_path / "w"
+    shutil.copytree(CORPUS, work)
+    out = work / "previous_run"
+    out.mkdir()
+    (out / "summary.csv").write_text("step,rho\n0,0.6\n")
+    (out / "run.json").write_text('{"scene_hash": "x"}')
+    before = sorted((p.name, p.read_bytes()) for p in out.iterdir())
+    p = gran("run", work / scene.name, "--out", out, check=False, timeout=60)
+    assert p.returncode == 2, p.stdout + p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, p.stderr
+    assert "Traceback" not in p.stderr + p.stdout
+    assert lines[0].startswith("gran-petsc: error:")
+    assert expected(scene) in lines[0]
+    assert sorted((q.name, q.read_bytes()) for q in out.iterdir()) == before
+
+
+def test_existing_run_directory_is_refused(tmp_path):
+    work = tmp_path / "w"
+    shutil.copytree(CORPUS, work)
+    scene = work / "ok.toml"
+    scene.write_text('[material]\nE = 7000.0\nnu = 0.35\n[particles]\nfile = "good_bed.csv"\n'
+                     '[die]\nradius = 1.0\nfinal_density = 0.05\n[load]\nsteps = 1\n')
+    out = work / "o"
+    out.mkdir()
+    (out / "summary.csv").write_text("keep me")
+    p = gran("run", scene, "--out", out, check=False)
+    assert p.returncode == 2 and "already holds" in p.stderr
+    assert (out / "summary.csv").read_text() == "keep me"
+    p = gran("run", scene, "--out", out, "--resume", check=False)
+    assert p.returncode == 2 and "holds no run" in p.stderr
+
+
+def test_unknown_command_line_option_and_help():
+    p = gran("run", "--bogus", check=False)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    p = gran("--help")
+    assert "run" in p.stdout and "PETSc options" in p.stdout

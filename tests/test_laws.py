@@ -1,0 +1,114 @@
+"""Contact-law kernels and stiffness blocks: closed forms and finite differences."""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from gran_petsc import options as gopt
+from gran_petsc.bed import Bed
+from gran_petsc.laws import contact_radius, hertz, hertz_constant, nonlocal_compliance
+from gran_petsc.scene import Material
+from gran_petsc.system import ParticleSystem
+from gran_petsc.walls import Cylinder, Plane
+
+gopt.apply_builtin()
+
+
+def test_hertz_constant_equal_spheres_and_wall():
+    E, nu, R = 7000.0, 0.35, 0.125
+    assert hertz_constant(E, nu, R, E, nu, R) == pytest.approx(
+        E * np.sqrt(2 * R) / (3 * (1 - nu**2)), rel=1e-14)
+    assert hertz_constant(E, nu, R) == pytest.approx(4 / 3 * E / (1 - nu**2) * np.sqrt(R),
+                                                     rel=1e-14)
+
+
+def test_hertz_constant_general():
+    E1, nu1, R1, E2, nu2, R2 = 7000.0, 0.3, 0.1, 2000.0, 0.45, 0.2
+    estar = 1 / ((1 - nu1**2) / E1 + (1 - nu2**2) / E2)
+    rstar = R1 * R2 / (R1 + R2)
+    assert hertz_constant(E1, nu1, R1, E2, nu2, R2) == pytest.approx(
+        4 / 3 * estar * np.sqrt(rstar), rel=1e-14)
+
+
+def test_hertz_force_and_derivative():
+    nH = np.array([3.0, 3.0, 3.0])
+    d = np.array([-0.1, 0.0, 0.04])
+    P, dP = hertz(nH, d)
+    assert P.tolist() == [0.0, 0.0, pytest.approx(3 * 0.04**1.5)]
+    h = 1e-7
+    Pp, _ = hertz(nH, d + h)
+    Pm, _ = hertz(nH, d - h)
+    assert dP[2] == pytest.approx((Pp[2] - Pm[2]) / (2 * h), rel=1e-7)
+    assert contact_radius(0.5, np.array([0.02]))[0] == pytest.approx(0.1)
+
+
+def test_nonlocal_compliance_values():
+    E, nu, R = 1.0, 0.3, 1.0
+    c_pi = nonlocal_compliance(1.0, E, nu, R)
+    assert c_pi == pytest.approx((1 + nu) * (3 - 2 * nu) / (4 * np.pi * R * E))
+    # sign change between 74 and 80 degrees for nu = 0.3..0.45 (physics.md)
+    for nu_, lo, hi in ((0.35, 75, 81), (0.45, 71, 77)):
+        assert nonlocal_compliance(np.sin(np.radians(lo) / 2), E, nu_, R) < 0
+        assert nonlocal_compliance(np.sin(np.radians(hi) / 2), E, nu_, R) > 0
+
+
+def _cluster(seed=3):
+    rng = np.random.default_rng(seed)
+    n = 9
+    r = rng.uniform(0.8, 1.2, n)
+    x = rng.uniform(-1.6, 1.6, (n, 3)) * np.array([1, 1, 1.5])
+    # squeeze them so that many pairs overlap
+    species = rng.integers(0, 2, n)
+    walls = [Plane("floor", np.array([0, 0, -2.0]), np.array([0.1, 0.0, 1.0]) / np.hypot(0.1, 1)),
+             Cylinder("die", np.array([0.05, -0.02, 0.0]), np.array([0, 0, 1.0]), 2.4)]
+    mats = [Material(1000.0, 0.3), Material(400.0, 0.45)]
+    return Bed(x, r, species), walls, mats
+
+
+@pytest.mark.parametrize("mat_type", ["aij", "baij"])
+def test_stiffness_matches_finite_differences(mat_type):
+    bed, walls, mats = _cluster()
+    s = ParticleSystem(MPI.COMM_WORLD, bed, mats, walls, skin=2.0, mat_type=mat_type)
+    s.rebuild()
+    ev = s.evaluate()
+    assert (ev.state.P > 0).sum() >= 5 and (ev.state.Pw > 0).sum() >= 2
+    K = s.assemble(s.X)
+    n = 3 * bed.n
+    Kd = K.getValues(range(n), range(n))
+    assert np.allclose(Kd, Kd.T, atol=1e-9 * abs(Kd).max())
+    X0 = s.X.getArray().copy()
+    h = 1e-6
+    fd = np.empty((n, n))
+    for k in range(n):
+        Xp = X0.copy()
+        Xp[k] += h
+        s.X.setArray(Xp)
+        gp = s.evaluate().grad.ravel().copy()
+        Xp[k] -= 2 * h
+        s.X.setArray(Xp)
+        gm = s.evaluate().grad.ravel().copy()
+        fd[:, k] = (gp - gm) / (2 * h)
+    s.X.setArray(X0)
+    # rattler rows carry the regularization only on the diagonal: compare off them
+    active = np.abs(fd).sum(axis=1) > 0
+    err = np.abs(Kd - fd)[active][:, active].max()
+    assert err < 1e-6 * np.abs(Kd).max()
+
+
+def test_gradient_is_energy_derivative():
+    bed, walls, mats = _cluster(5)
+    s = ParticleSystem(MPI.COMM_WORLD, bed, mats, walls, skin=2.0)
+    s.rebuild()
+    X0 = s.X.getArray().copy()
+    g = s.evaluate().grad.ravel().copy()
+    h = 1e-6
+    for k in range(0, 3 * bed.n, 4):
+        Xp = X0.copy()
+        Xp[k] += h
+        s.X.setArray(Xp)
+        ep = s.energy()
+        Xp[k] -= 2 * h
+        s.X.setArray(Xp)
+        em = s.energy()
+        assert (ep - em) / (2 * h) == pytest.approx(g[k], abs=1e-7 * np.abs(g).max())
+    s.X.setArray(X0)
