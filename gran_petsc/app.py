@@ -112,6 +112,13 @@ def build_path(scene, bed, walls, disp, die):
     return path
 
 
+def _stiffness_option():
+    v = gopt.get_str("gran_stiffness")
+    if v not in ("exact", "spd", "auto"):
+        raise UserError(f"-gran_stiffness {v!r}: expected exact, spd or auto")
+    return v
+
+
 def run(scene_arg, out, resume=False, overwrite=False):
     """Run a scene; returns the summary rows (all ranks)."""
     from gran_petsc.equilibrium import Equilibrium
@@ -134,7 +141,9 @@ def run(scene_arg, out, resume=False, overwrite=False):
     if mat_type not in ("aij", "baij"):
         raise UserError(f"-gran_mat_type {mat_type!r}: expected aij or baij")
     system = ParticleSystem(comm, bed, scene.materials, walls, skin=gopt.get_real("gran_skin"),
-                            mat_type=mat_type)
+                            mat_type=mat_type,
+                            overlap_floor=gopt.get_real("gran_overlap_floor"),
+                            stiffness=_stiffness_option())
     if scene.model["contact"] != "hertz":
         from gran_petsc.nonlocal_model import attach
 

@@ -19,8 +19,12 @@ from petsc4py import PETSc
 EYE = np.eye(3)
 
 
-def pair_blocks(s):
+def pair_blocks(s, geometric=True):
+    """Exact pair block; geometric=False drops -(P/d)(I - n n), which is negative under
+    compression, leaving a positive semi-definite K (a Gauss-Newton-like model)."""
     nn = s.n[:, :, None] * s.n[:, None, :]
+    if not geometric:
+        return s.dP[:, None, None] * nn
     return s.dP[:, None, None] * nn - (s.P / s.d)[:, None, None] * (EYE - nn)
 
 
@@ -32,7 +36,9 @@ def wall_blocks(s):
 
 
 class Stiffness:
-    def __init__(self, contacts, petsc_local, start, n_total, comm, mat_type="aij"):
+    def __init__(self, contacts, petsc_local, start, n_total, comm, mat_type="aij",
+                 geometric=True):
+        self.geometric = geometric  # default for assemble(); callers may override per call
         c = contacts
         no = c.n_owned
         oa, ob = c.owned_a, c.owned_b
@@ -82,10 +88,11 @@ class Stiffness:
         self.mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
         self.contacts = contacts
 
-    def blocks(self, s, rattler_k=0.0, shift=0.0):
+    def blocks(self, s, rattler_k=0.0, shift=0.0, geometric=None):
         """Block values [n_blocks, 3, 3] of K at contact state s."""
         c = self.contacts
-        src = np.concatenate([pair_blocks(s), wall_blocks(s)])
+        geometric = self.geometric if geometric is None else geometric
+        src = np.concatenate([pair_blocks(s, geometric), wall_blocks(s)])
         contrib = (src[self.src] * self.sign[:, None, None]).reshape(-1, 9)
         V = np.empty((self.n_blocks, 9))
         for j in range(9):
@@ -99,9 +106,9 @@ class Stiffness:
         V[self.diag_pos] += add[:, None, None] * EYE
         return V
 
-    def assemble(self, s, rattler_k=0.0, shift=0.0, mat=None):
+    def assemble(self, s, rattler_k=0.0, shift=0.0, mat=None, geometric=None):
         mat = mat or self.mat
-        V = self.blocks(s, rattler_k, shift).reshape(-1)
+        V = self.blocks(s, rattler_k, shift, geometric).reshape(-1)
         mat.zeroEntries()
         if self.mat_type == "baij":
             # petsc4py passes each block row's blocks one after another, 3x3 row-major each

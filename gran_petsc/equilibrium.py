@@ -5,6 +5,11 @@ Methods (option -gran_method):
   newtontrdc  SNES trust region with dogleg + Cauchy fallback
   newtonls    SNES Newton with backtracking line search
   ntr, nls    TAO Newton trust region / line search on the energy U, Steihaug CG (stcg)
+  lmvm, bncg  TAO quasi-Newton / nonlinear CG on U (no Hessian; for unjammed beds)
+  lm          Levenberg-Marquardt trust region on U with Marquardt scaling: steps solve
+              (K + lambda diag K) s = -g by KSP (CG); lambda adapts to the energy
+              reduction ratio (Nielsen's rule).  Scale-invariant, so rattler-like particles
+              with tiny stiffness do not shrink the steps of the rest.
 The residual is the energy gradient g = -(net contact force); its Jacobian is K.  Convergence
 is force balance (-gran_ftol): max_i |g_i| < ftol * mean contact force, checked by our own
 test for every method, so all methods stop at the same accuracy.
@@ -26,7 +31,11 @@ METHODS = {
                           "ksp_type": "cg", "pc_type": "jacobi"}),
     "ntr": ("tao", {"tao_type": "ntr", "tao_ntr_ksp_type": "stcg", "tao_ntr_pc_type": "jacobi"}),
     "nls": ("tao", {"tao_type": "nls", "tao_nls_ksp_type": "stcg", "tao_nls_pc_type": "jacobi"}),
+    "lmvm": ("tao", {"tao_type": "lmvm"}),
+    "bncg": ("tao", {"tao_type": "bncg", "tao_ls_type": "armijo"}),
+    "lm": ("lm", {"ksp_type": "cg", "pc_type": "jacobi"}),
 }
+NEEDS_HESSIAN = {"newtontr", "newtontrdc", "newtonls", "ntr", "nls", "lm"}
 COMMON = {"ksp_rtol": "1e-8", "ksp_max_it": "2000", "tao_ntr_ksp_rtol": "1e-8",
           "tao_nls_ksp_rtol": "1e-8", "tao_ntr_ksp_max_it": "2000", "tao_nls_ksp_max_it": "2000"}
 
@@ -62,9 +71,12 @@ class Equilibrium:
         self._lin_its = 0
 
     # callbacks ----------------------------------------------------------------------
-    def _residual(self, _solver, X, G):
+    def _residual(self, _snes, X, G):
         ev = self.system.evaluate(X)
-        G.setArray(ev.grad.ravel())
+        if ev.valid:
+            G.setArray(ev.grad.ravel())
+        else:  # outside the neighbor list's reach: a huge residual makes SNES step back
+            G.set(1e150)
 
     def _jacobian(self, _solver, X, J, P):
         self.system.assemble(X, self.shift, mat=P)
@@ -75,7 +87,7 @@ class Equilibrium:
         ev = self.system.evaluate(X)
         G.setArray(ev.grad.ravel())
         e = self.system.part.sum(self.system.contacts.energy(ev.state))
-        return e if ev.finite else np.inf
+        return e if ev.finite and ev.valid else np.inf
 
     def _reason(self, it):
         ev = self.system.evaluate(self.solver.getSolution())
@@ -109,6 +121,9 @@ class Equilibrium:
     # setup ----------------------------------------------------------------------------
     def _create(self):
         comm = self.system.comm
+        if self.kind == "lm":
+            self.solver = LevenbergMarquardt(self)
+            return
         if self.kind == "snes":
             s = PETSc.SNES().create(comm=comm)
             s.setFunction(self._residual, self.system.X.duplicate())
@@ -122,6 +137,8 @@ class Equilibrium:
             s.setObjectiveGradient(self._objgrad, self.system.X.duplicate())
             s.setConvergenceTest(self._tao_test)
             s.setMaximumIterations(self.max_it + 1)
+            # petsc4py runs TAO's default test before ours: neutralize its gradient tolerances
+            s.setTolerances(gatol=0.0, grtol=0.0, gttol=0.0)
             s.setFromOptions()
         self.solver = s
 
@@ -130,6 +147,8 @@ class Equilibrium:
         if self.solver is None:
             self._create()
         K = self.system.K.mat
+        if self.method not in NEEDS_HESSIAN or self.kind == "lm":
+            return
         if self.kind == "snes":
             self.solver.setJacobian(self._jacobian, K, K)
         else:
@@ -138,7 +157,9 @@ class Equilibrium:
     def solve(self) -> SolveResult:
         self.set_operators()
         X = self.system.X
-        if self.kind == "snes":
+        if self.kind == "lm":
+            ok, reason, its, lin = self.solver.solve()
+        elif self.kind == "snes":
             self.solver.solve(None, X)
             code = self.solver.getConvergedReason()
             its = self.solver.getIterationNumber()
@@ -162,3 +183,99 @@ class Equilibrium:
         if self.solver is not None:
             self.solver.destroy()
             self.solver = None
+
+
+class LevenbergMarquardt:
+    """Levenberg-Marquardt trust region on the energy, with PETSc KSP for the steps.
+
+    Model m(s) = g.s + 1/2 s.K s; step (K + lam D) s = -g, D = diag K (Marquardt scaling);
+    accept when the energy drop is at least 1e-4 of the predicted one, then
+    lam *= max(1/3, 1 - (2 r - 1)^3) (Nielsen 1999); on rejection lam *= nu, nu *= 2.
+    Options: -gran_lm_lambda0 (1e-3), -gran_lm_lambda_min (1e-12).
+    """
+
+    def __init__(self, eq):
+        self.eq = eq
+        sysm = eq.system
+        self.ksp = PETSc.KSP().create(comm=sysm.comm)
+        self.ksp.setFromOptions()
+        opts = PETSc.Options()
+        self.lam0 = opts.getReal("gran_lm_lambda0", 1e-3)
+        self.lam_min = opts.getReal("gran_lm_lambda_min", 1e-12)
+        self.lam = self.lam0
+        self._X = None
+
+    def getSolution(self):
+        return self.eq.system.X
+
+    def destroy(self):
+        self.ksp.destroy()
+
+    def solve(self):
+        eq, sysm = self.eq, self.eq.system
+        X = sysm.X
+        g, s, Ks, D, Xt, W = (X.duplicate() for _ in range(6))
+        lin = 0
+        self.lam = max(self.lam, self.lam0)
+        nu = 2.0
+        try:
+            it = 0
+            while True:
+                r = eq._reason(it)
+                if r != 0:
+                    reason = {1: "CONVERGED_FORCE_BALANCE", -1: "DIVERGED_NAN",
+                              -2: "DIVERGED_MAX_IT"}[r]
+                    return r == 1, reason, it, lin
+                ev = sysm.evaluate(X)
+                g.setArray(ev.grad.ravel())
+                U = sysm.energy(X)
+                K = sysm.assemble(X, eq.shift)
+                K.getDiagonal(D)
+                d = np.abs(D.getArray())
+                dmax = sysm.part.max(float(d.max(initial=0.0)))
+                D.setArray(np.maximum(d, 1e-12 * max(dmax, 1e-300)))
+                lam_on = 0.0
+                for _try in range(60):
+                    Dl = D.copy()
+                    Dl.scale(self.lam - lam_on)
+                    K.setDiagonal(Dl, addv=PETSc.InsertMode.ADD_VALUES)
+                    Dl.destroy()
+                    lam_on = self.lam
+                    self.ksp.setOperators(K)
+                    g.scale(-1.0)
+                    self.ksp.solve(g, s)
+                    g.scale(-1.0)
+                    lin += self.ksp.getIterationNumber()
+                    ok_lin = self.ksp.getConvergedReason() > 0 or \
+                        self.ksp.getConvergedReason() == PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT
+                    accept = False
+                    if ok_lin:
+                        K.mult(s, Ks)
+                        # K s without the damping term: m(s) = g.s + 1/2 s.K s
+                        W.pointwiseMult(s, D)
+                        Ks.axpy(-self.lam, W)
+                        pred = g.dot(s) + 0.5 * s.dot(Ks)
+                        X.copy(Xt)
+                        Xt.axpy(1.0, s)
+                        evt = sysm.evaluate(Xt)
+                        if evt.valid and evt.finite and pred < 0:
+                            dU = sysm.energy(Xt) - U
+                            ratio = dU / pred
+                            if ratio > 1e-4:
+                                accept = True
+                    if accept:
+                        Xt.copy(X)
+                        if sysm.displacement_since_build() > 0.25 * sysm.margin:
+                            sysm.rebuild()   # keep the Verlet list valid as particles move
+                        self.lam = max(self.lam * max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3),
+                                       self.lam_min)
+                        nu = 2.0
+                        break
+                    self.lam *= nu
+                    nu *= 2.0
+                else:
+                    return False, "DIVERGED_LM_LAMBDA", it, lin
+                it += 1
+        finally:
+            for v in (g, s, Ks, D, Xt, W):
+                v.destroy()

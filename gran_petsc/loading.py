@@ -61,21 +61,23 @@ class Compaction:
         self.eps_tol = scene.output["eps_tol"]
         self.gap = scene.output["gap"] * system.r_mean
         self.every = scene.output["every"]
+        self.predictor = gopt.get_str("gran_predictor")
+        self.max_rebuilds = 50
 
     # one equilibrium at fixed walls -------------------------------------------------------
     def _solve_here(self):
-        res = None
-        for _ in range(5):
+        """Solve; when the solver stalls at the edge of the Verlet skin, rebuild and go on."""
+        for _ in range(self.max_rebuilds):
             res = self.solver.solve()
-            if not self.system.any_stale():
-                break
-            self.system.rebuild()   # particles left the skin: recheck with a fresh list
+            if res.converged or self.system.displacement_since_build() < 0.25 * self.system.margin:
+                return res
+            self.system.rebuild()
         return res
 
     def _place(self, lam_from, lam_to):
         """Move walls to lam_to and predict positions (affine with the punch)."""
         sysm = self.system
-        if self.path.die is not None and lam_to != lam_from:
+        if self.predictor == "affine" and self.path.die is not None and lam_to != lam_from:
             zb = self.path.die.bottom
             scale = self.path.height(lam_to) / self.path.height(lam_from)
             x = sysm.X.getArray().reshape(-1, 3)

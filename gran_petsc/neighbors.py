@@ -22,12 +22,12 @@ class NeighborList:
     x_ref: np.ndarray  # [n_owned, 3] owned positions at build time
     margin: float
 
-    def moved_too_far(self, x_owned: np.ndarray) -> bool:
-        """True when some owned particle moved more than margin/2 since the build."""
+    def max_displacement(self, x_owned: np.ndarray) -> float:
+        """Largest displacement of an owned particle since the build."""
         if len(x_owned) == 0:
-            return False
-        d2 = np.einsum("ij,ij->i", x_owned - self.x_ref, x_owned - self.x_ref)
-        return bool(d2.max() > 0.25 * self.margin**2)
+            return 0.0
+        d = x_owned - self.x_ref
+        return float(np.sqrt(np.einsum("ij,ij->i", d, d).max()))
 
 
 def find_pairs(x, r, petsc, n_owned, margin):

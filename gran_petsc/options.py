@@ -10,14 +10,21 @@ from petsc4py import PETSc
 
 # Our own options (prefix gran_), with built-in defaults and meaning.
 GRAN_OPTIONS = {
-    "gran_method": ("newtontr", "equilibrium solver: newtontr, newtontrdc, newtonls (SNES), "
+    "gran_method": ("lm", "equilibrium solver: newtontr, newtontrdc, newtonls (SNES), "
                     "ntr, nls (TAO, Steihaug CG)"),
     "gran_ftol": ("1e-6", "converged when max |net force on a particle| < ftol x mean contact "
                   "force"),
     "gran_max_it": ("60", "Newton iterations per solve attempt"),
     "gran_max_cuts": ("6", "halvings of a failing load increment before the run stops"),
+    "gran_overlap_floor": ("1e-9", "net forces below the Hertz force of this overlap (in mean "
+                           "radii) count as zero: a loose bed is force-free"),
+    "gran_predictor": ("affine", "start of each load step: affine (scale positions with the "
+                       "punch) or none (previous equilibrium)"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
     "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),
+    "gran_stiffness": ("auto", "K of the Newton model: exact (paper's K, indefinite under "
+                       "compression), spd (drops the negative geometric term), auto (spd "
+                       "until the force residual < 1e-2, then exact)"),
     "gran_mat_type": ("aij", "stiffness matrix: aij (block size 3) or baij"),
     "gran_monitor": (None, "print the force-balance residual at every Newton iteration"),
     "gran_nl_max_sweeps": ("200", "max gamma_NL fixed-point sweeps per evaluation"),

@@ -16,7 +16,7 @@ from petsc4py import PETSc
 from gran_petsc import neighbors
 from gran_petsc.assembly import Stiffness
 from gran_petsc.contacts import Contacts, ContactState
-from gran_petsc.laws import get_law
+from gran_petsc.laws import get_law, hertz_constant
 from gran_petsc.parallel import Halo, Partition
 
 EV_DETECT = PETSc.Log.Event("GranContactDetect")
@@ -33,19 +33,27 @@ class Evaluation:
     n_active: float        # number of force-carrying contacts (global)
     g_max: float           # max |net force| on a particle (global)
     finite: bool
+    valid: bool            # False: a particle left the Verlet skin; the list may miss contacts
+    f_floor: float         # force of an overlap of -gran_overlap_floor x R: counts as zero
 
     @property
     def residual(self) -> float:
-        """Force balance: max |net force on a particle| / mean contact force."""
-        if not self.finite:
+        """Force balance: max |net force on a particle| / mean contact force.
+
+        Net forces below f_floor count as zero, so a loose (force-free) bed with touching
+        particles is an equilibrium rather than an endless solve.
+        """
+        if not (self.finite and self.valid):
             return float("nan")
-        if self.f_mean > 0:
-            return self.g_max / self.f_mean
-        return 0.0 if self.g_max == 0 else float("inf")
+        if self.g_max <= self.f_floor:
+            return 0.0
+        return self.g_max / self.f_mean if self.f_mean > 0 else float("inf")
 
 
 class ParticleSystem:
-    def __init__(self, comm, bed, materials, walls, law="hertz", skin=0.2, mat_type="aij"):
+    def __init__(self, comm, bed, materials, walls, law="hertz", skin=0.2, mat_type="aij",
+                 overlap_floor=1e-9, stiffness="auto"):
+        self.stiffness = stiffness
         self.comm = comm
         self.part = part = Partition(comm, bed.x)
         p = part.gid_of_petsc
@@ -57,12 +65,15 @@ class ParticleSystem:
         self.r_mean = float(np.mean(bed.r))
         self.margin = skin * self.r_mean
         self.mat_type = mat_type
+        E = np.mean([m.E for m in materials])
+        nu = np.mean([m.nu for m in materials])
+        nh = hertz_constant(E, nu, self.r_mean, E, nu, self.r_mean)
+        self.f_floor = float(nh * (overlap_floor * self.r_mean) ** 1.5)
         self.X = part.create_vec()
         self.X.setArray(bed.x[part.owned_gid].ravel())
         self.nonlocal_model = None   # set by the nonlocal formulation
         self.halo = self.contacts = self.K = None
         self._cache = []
-        self.stale = False
 
     # layout ---------------------------------------------------------------------------
     @property
@@ -93,7 +104,6 @@ class ParticleSystem:
         self.K = Stiffness(self.contacts, self.halo.petsc, self.part.start, self.part.n_total,
                            self.comm, self.mat_type)
         self._cache = []
-        self.stale = False
         if self.nonlocal_model is not None:
             self.nonlocal_model.rebuild(self)
         EV_DETECT.end()
@@ -117,11 +127,11 @@ class ParticleSystem:
         fsum, cnt = c.force_sums(state)
         gmax = float(np.sqrt(np.einsum("ij,ij->i", grad, grad).max())) if len(grad) else 0.0
         finite = bool(np.isfinite(gmax) and np.isfinite(fsum))
-        sums = self.part.sum_array([fsum, cnt, 0.0 if finite else 1.0])
+        stale = c.nl.max_displacement(x[:self.n_owned]) > 0.5 * self.margin
+        sums = self.part.sum_array([fsum, cnt, 0.0 if finite else 1.0, float(stale)])
         gmax = self.part.max(gmax if np.isfinite(gmax) else np.inf)
         ev = Evaluation(x, state, grad, sums[0] / sums[1] if sums[1] else 0.0, sums[1], gmax,
-                        sums[2] == 0)
-        self.stale = self.stale or c.nl.moved_too_far(x[:self.n_owned])
+                        sums[2] == 0, sums[3] == 0, self.f_floor)
         self._cache = ([ev] + self._cache)[:2]
         EV_CONTACT.end()
         return ev
@@ -134,10 +144,13 @@ class ParticleSystem:
         return tot[0] / tot[1] if tot[1] else 1.0
 
     def assemble(self, X, shift=0.0, mat=None):
+        """K at X: exact, spd (no geometric term), or auto = spd until the force residual
+        drops below 1e-2, then exact (fast global phase, quadratic final phase)."""
         ev = self.evaluate(X)
         EV_ASSEMBLY.begin()
         k = self.mean_stiffness(ev)
-        m = self.K.assemble(ev.state, rattler_k=k, shift=shift, mat=mat)
+        geometric = {"exact": True, "spd": False}.get(self.stiffness, ev.residual < 1e-2)
+        m = self.K.assemble(ev.state, rattler_k=k, shift=shift, mat=mat, geometric=geometric)
         EV_ASSEMBLY.end()
         return m
 
@@ -147,5 +160,5 @@ class ParticleSystem:
     def wall_forces(self, ev: Evaluation) -> np.ndarray:
         return self.part.sum_array(self.contacts.wall_forces(ev.state, len(self.walls)))
 
-    def any_stale(self) -> bool:
-        return self.part.any(self.stale)
+    def displacement_since_build(self) -> float:
+        return self.part.max(self.contacts.nl.max_displacement(self.x_owned()))
