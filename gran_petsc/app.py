@@ -135,7 +135,7 @@ def run(scene_arg, out, resume=False, overwrite=False):
     die = make_die(scene, bed)
     walls, disp, names = make_walls(scene, die)
     check_geometry(bed, walls, scene.particles["max_overlap"])
-    path = build_path(scene, bed, walls, disp, die)
+    build_path(scene, bed, walls, disp, die)   # validates final_density before any work
     first = prepare_dir(out, scene, comm, resume=resume, overwrite=overwrite)
     mat_type = gopt.get_str("gran_mat_type")
     if mat_type not in ("aij", "baij"):
@@ -149,7 +149,16 @@ def run(scene_arg, out, resume=False, overwrite=False):
 
         attach(system, scene)
     solver = Equilibrium(system)
-    writer = ResultWriter(out, system, scene, names, comm)
+    if scene.particles["generator"] and scene.particles["jam"] and first <= 0:
+        from gran_petsc.jamming import jam
+
+        PETSc.Sys.Print(f"gran-petsc: jamming the generated bed of {bed.n} particles")
+        res = jam(system, solver, die, scene.jamming, bed.solid_volume())
+        die = Die(die.radius, die.center, die.bottom, res.height)
+        walls, disp, names = make_walls(scene, die)
+        system.set_walls(walls)
+    path = build_path(scene, bed, walls, disp, die)
+    writer = ResultWriter(out, system, scene, names, comm, die=die)
     PETSc.Sys.Print(f"gran-petsc: {bed.n} particles on {comm.size} rank(s), "
                     f"{len(walls)} walls, model {scene.model['contact']}, "
                     f"solver {solver.method}; results in {out}")

@@ -10,6 +10,8 @@ Methods (option -gran_method):
               (K + lambda diag K) s = -g by KSP (CG); lambda adapts to the energy
               reduction ratio (Nielsen's rule).  Scale-invariant, so rattler-like particles
               with tiny stiffness do not shrink the steps of the rest.
+  fire        FIRE 2.0 damped dynamics (Guenole et al. 2020): cheap iterations that follow
+              rearrangements; used by the jamming protocol to approach the jammed state.
 The residual is the energy gradient g = -(net contact force); its Jacobian is K.  Convergence
 is force balance (-gran_ftol): max_i |g_i| < ftol * mean contact force, checked by our own
 test for every method, so all methods stop at the same accuracy.
@@ -34,6 +36,7 @@ METHODS = {
     "lmvm": ("tao", {"tao_type": "lmvm"}),
     "bncg": ("tao", {"tao_type": "bncg", "tao_ls_type": "armijo"}),
     "lm": ("lm", {"ksp_type": "cg", "pc_type": "jacobi"}),
+    "fire": ("fire", {}),
 }
 NEEDS_HESSIAN = {"newtontr", "newtontrdc", "newtonls", "ntr", "nls", "lm"}
 COMMON = {"ksp_rtol": "1e-8", "ksp_max_it": "2000", "tao_ntr_ksp_rtol": "1e-8",
@@ -54,9 +57,9 @@ class SolveResult:
 
 
 class Equilibrium:
-    def __init__(self, system):
+    def __init__(self, system, method=None):
         self.system = system
-        self.method = gopt.get_str("gran_method")
+        self.method = method or gopt.get_str("gran_method")
         if self.method not in METHODS:
             from gran_petsc.errors import UserError
             raise UserError(f"-gran_method {self.method!r}: expected one of {', '.join(METHODS)}")
@@ -64,6 +67,9 @@ class Equilibrium:
         for k, v in {**defaults, **COMMON}.items():
             gopt.set_default(k, v)
         self.ftol = gopt.get_real("gran_ftol")
+        # > 0 (jamming protocol only): a state whose mean contact force is below this counts
+        # as unloaded (an unjammed bed), and the solve stops there.
+        self.f_unloaded = 0.0
         self.max_it = gopt.get_int("gran_max_it")
         self.shift = gopt.get_real("gran_shift")
         self.monitor = gopt.get_bool("gran_monitor")
@@ -93,11 +99,13 @@ class Equilibrium:
         ev = self.system.evaluate(self.solver.getSolution())
         res = ev.residual
         if self.monitor:
+            lam = getattr(self.solver, "lam", None)
             PETSc.Sys.Print(f"    it {it:3d}  force residual {res:.3e}  "
-                            f"mean force {ev.f_mean:.3e} N")
+                            f"mean force {ev.f_mean:.3e} N  max net force {ev.g_max:.3e} N"
+                            + (f"  lambda {lam:.1e}" if lam is not None else ""))
         if not np.isfinite(res):
             return -1
-        if res < self.ftol:
+        if res < self.ftol or (ev.valid and ev.f_mean < self.f_unloaded):
             return 1
         if it >= self.max_it:
             return -2
@@ -124,6 +132,9 @@ class Equilibrium:
         if self.kind == "lm":
             self.solver = LevenbergMarquardt(self)
             return
+        if self.kind == "fire":
+            self.solver = Fire(self)
+            return
         if self.kind == "snes":
             s = PETSc.SNES().create(comm=comm)
             s.setFunction(self._residual, self.system.X.duplicate())
@@ -147,7 +158,7 @@ class Equilibrium:
         if self.solver is None:
             self._create()
         K = self.system.K.mat
-        if self.method not in NEEDS_HESSIAN or self.kind == "lm":
+        if self.method not in NEEDS_HESSIAN or self.kind in ("lm", "fire"):
             return
         if self.kind == "snes":
             self.solver.setJacobian(self._jacobian, K, K)
@@ -157,7 +168,7 @@ class Equilibrium:
     def solve(self) -> SolveResult:
         self.set_operators()
         X = self.system.X
-        if self.kind == "lm":
+        if self.kind in ("lm", "fire"):
             ok, reason, its, lin = self.solver.solve()
         elif self.kind == "snes":
             self.solver.solve(None, X)
@@ -176,7 +187,7 @@ class Equilibrium:
             reason = TAO_REASON.get(code, str(code))
             ok = code > 0 and code == PETSc.TAO.Reason.CONVERGED_GATOL
         ev = self.system.evaluate(X)
-        ok = ok and ev.residual < self.ftol
+        ok = ok and (ev.residual < self.ftol or (ev.valid and ev.f_mean < self.f_unloaded))
         return SolveResult(bool(ok), reason, int(its), int(lin), ev.residual)
 
     def destroy(self):
@@ -261,6 +272,10 @@ class LevenbergMarquardt:
                         if evt.valid and evt.finite and pred < 0:
                             dU = sysm.energy(Xt) - U
                             ratio = dU / pred
+                            if -pred < 1e-8 * U:
+                                # energy change near the round-off of U: judge the step by
+                                # the norm of the net forces instead
+                                ratio = 0.5 if evt.g_norm < ev.g_norm else 0.0
                             if ratio > 1e-4:
                                 accept = True
                     if accept:
@@ -279,3 +294,69 @@ class LevenbergMarquardt:
         finally:
             for v in (g, s, Ks, D, Xt, W):
                 v.destroy()
+
+
+class Fire:
+    """FIRE 2.0 (Guenole et al., Comput. Mater. Sci. 175 (2020) 109584) on the energy.
+
+    Unit masses; the time step starts at dt0 = 0.2/sqrt(k_max) (k_max: stiffest contact) and
+    adapts; no particle moves more than 0.02 mean radii per iteration.
+    """
+
+    N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
+
+    def __init__(self, eq):
+        self.eq = eq
+
+    def getSolution(self):
+        return self.eq.system.X
+
+    def destroy(self):
+        pass
+
+    def solve(self):
+        eq, sysm = self.eq, self.eq.system
+        part = sysm.part
+        dmax = 0.02 * sysm.r_mean
+        ev = sysm.evaluate()
+        s = ev.state
+        kmax = part.max(float(max(s.dP.max(initial=0.0), s.dPw.max(initial=0.0))))
+        dt0 = 0.2 / np.sqrt(kmax) if kmax > 0 else dmax
+        dt, dt_max, dt_min = dt0, 10 * dt0, 0.02 * dt0
+        alpha, n_pos = self.ALPHA0, 0
+        v = np.zeros((sysm.n_owned, 3))
+        it = 0
+        while True:
+            r = eq._reason(it)
+            if r != 0:
+                reason = {1: "CONVERGED_FORCE_BALANCE", -1: "DIVERGED_NAN",
+                          -2: "DIVERGED_MAX_IT"}[r]
+                return r == 1, reason, it, 0
+            f = -sysm.evaluate().grad
+            x = sysm.X.getArray()            # owned rows, writable view
+            P = part.sum(float(np.vdot(f, v)))
+            if P > 0:
+                n_pos += 1
+                if n_pos > self.N_DELAY:
+                    dt = min(dt * self.F_INC, dt_max)
+                    alpha *= self.F_ALPHA
+            else:
+                n_pos = 0
+                dt = max(dt * self.F_DEC, dt_min)
+                alpha = self.ALPHA0
+                x -= 0.5 * dt * v.ravel()     # half step back (FIRE 2.0)
+                v[:] = 0.0
+            v += dt * f
+            vn = np.sqrt(part.sum(float(np.vdot(v, v))))
+            fn = np.sqrt(part.sum(float(np.vdot(f, f))))
+            if P > 0 and fn > 0:
+                v = (1 - alpha) * v + alpha * (vn / fn) * f
+            step = dt * v
+            big = part.max(float(np.abs(step).max(initial=0.0)))
+            if big > dmax:
+                step *= dmax / big
+            x += step.ravel()
+            del x
+            if sysm.displacement_since_build() > 0.25 * sysm.margin:
+                sysm.rebuild()
+            it += 1

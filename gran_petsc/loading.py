@@ -63,16 +63,37 @@ class Compaction:
         self.every = scene.output["every"]
         self.predictor = gopt.get_str("gran_predictor")
         self.max_rebuilds = 50
+        self.fallback = None
+        if gopt.get_str("gran_fallback") == "fire" and solver.method != "fire":
+            from gran_petsc.equilibrium import Equilibrium
+
+            self.fallback = Equilibrium(system, method="fire")
+            self.fallback.ftol = max(solver.ftol, gopt.get_real("gran_fallback_ftol"))
+            self.fallback.max_it = gopt.get_int("gran_fallback_max_it")
 
     # one equilibrium at fixed walls -------------------------------------------------------
-    def _solve_here(self):
+    def _solve_with(self, solver):
         """Solve; when the solver stalls at the edge of the Verlet skin, rebuild and go on."""
         for _ in range(self.max_rebuilds):
-            res = self.solver.solve()
+            res = solver.solve()
             if res.converged or self.system.displacement_since_build() < 0.25 * self.system.margin:
                 return res
             self.system.rebuild()
         return res
+
+    def _solve_here(self):
+        """Primary method; if it fails, FIRE follows the rearrangement to within
+        -gran_fallback_ftol and the primary method polishes from there."""
+        res = self._solve_with(self.solver)
+        if res.converged or self.fallback is None:
+            return res
+        fb = self._solve_with(self.fallback)
+        again = self._solve_with(self.solver)
+        again.iterations += res.iterations + fb.iterations
+        again.linear_iterations += res.linear_iterations
+        if not again.converged:
+            again.reason = f"{res.reason}; fire {fb.reason}; {again.reason}"
+        return again
 
     def _place(self, lam_from, lam_to):
         """Move walls to lam_to and predict positions (affine with the punch)."""

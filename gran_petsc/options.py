@@ -14,12 +14,16 @@ GRAN_OPTIONS = {
                     "ntr, nls (TAO, Steihaug CG)"),
     "gran_ftol": ("1e-6", "converged when max |net force on a particle| < ftol x mean contact "
                   "force"),
-    "gran_max_it": ("60", "Newton iterations per solve attempt"),
+    "gran_max_it": ("300", "Newton iterations per solve attempt"),
     "gran_max_cuts": ("6", "halvings of a failing load increment before the run stops"),
     "gran_overlap_floor": ("1e-9", "net forces below the Hertz force of this overlap (in mean "
                            "radii) count as zero: a loose bed is force-free"),
     "gran_predictor": ("affine", "start of each load step: affine (scale positions with the "
                        "punch) or none (previous equilibrium)"),
+    "gran_fallback": ("fire", "when the method fails on a step: fire (FIRE follows the "
+                      "rearrangement, then the method polishes) or none"),
+    "gran_fallback_ftol": ("1e-3", "force residual FIRE aims for before handing back"),
+    "gran_fallback_max_it": ("20000", "FIRE iterations per fallback"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
     "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),
     "gran_stiffness": ("auto", "K of the Newton model: exact (paper's K, indefinite under "

@@ -118,13 +118,15 @@ def _prepare(out: Path, scene, resume, overwrite) -> int:
 
 
 class ResultWriter:
-    def __init__(self, out: Path, system, scene, wall_names, comm):
+    def __init__(self, out: Path, system, scene, wall_names, comm, die=None):
         self.out, self.system, self.comm = out, system, comm
+        self.die = die
         self.scene = scene
         self.wall_names = wall_names
         self.every = scene.output["every"]
         self.write_contacts = scene.output["contacts"]
         self.written = []       # steps with a step file
+        self.x0 = None          # owned positions at the first written state (displacement)
         h5py = _h5()
         if comm.size == 1:
             self.mode = "serial"
@@ -196,41 +198,68 @@ class ResultWriter:
         comm.Barrier()
 
     def step_data(self, ev, gnl_pp=None, gnl_pw=None):
-        """Per-rank arrays of one equilibrium state (particles blocked by gid, contacts own)."""
-        s, c = ev.state, self.system.contacts
-        part = self.system.part
-        x_block = part.to_gid_blocks(ev.x[:self.system.n_owned])
-        gid = self.system.halo.gid
-        # A pair is written by the owner of its lower-PETSc endpoint (a), exactly once.
-        pp = (s.P > 0) & c.owned_a
-        pw = s.Pw > 0
+        """Per-rank arrays of one state: particle rows moved to their gid block, contacts
+        of this rank (a pair is written by the owner of its lower-PETSc endpoint, once)."""
+        sysm = self.system
+        s, c = ev.state, sysm.contacts
+        part, no = sysm.part, sysm.n_owned
+        gid = sysm.halo.gid
+        x = ev.x[:no]
+        if self.x0 is None:
+            self.x0 = x.copy()
+        # per-particle: force-carrying contacts and the sum of their force magnitudes
+        act, actw = s.P > 0, s.Pw > 0
+        oa, ob = c.owned_a & act, c.owned_b & act
+        ncon = (np.bincount(c.a[oa], minlength=no) + np.bincount(c.b[ob], minlength=no)
+                + np.bincount(c.wp[actw], minlength=no))[:no]
+        fsum = (np.bincount(c.a[oa], s.P[oa], minlength=no)
+                + np.bincount(c.b[ob], s.P[ob], minlength=no)
+                + np.bincount(c.wp[actw], s.Pw[actw], minlength=no))[:no]
+        per = np.column_stack([x, x - self.x0, ncon, fsum])
+        block = part.to_gid_blocks(per)
+        particles = {"particles/x": block[:, 0:3], "particles/displacement": block[:, 3:6],
+                     "particles/contacts": block[:, 6].astype(np.int32),
+                     "particles/force_sum": block[:, 7],
+                     "particles/rattler": (block[:, 6] < 4).astype(np.uint8)}
+        pp = act & c.owned_a
+        pw = actw
         a_pp, a_pw = c.radius(s)
         gnl = np.zeros(c.m) if gnl_pp is None else gnl_pp
         gnlw = np.zeros(len(c.wp)) if gnl_pw is None else gnl_pw
+        r = c.r
+        n_pp, n_pw = s.n[pp], s.nw[pw]
+        point_pp = ev.x[c.b[pp]] + n_pp * (s.d[pp] * r[c.b[pp]] / (r[c.a[pp]] + r[c.b[pp]]))[:, None]
+        point_pw = ev.x[c.wp[pw]] - n_pw * (r[c.wp[pw]] - s.gamma_w[pw])[:, None]
+        sums = part.sum_array([s.P[pp].sum(), pp.sum(), s.Pw[pw].sum(), pw.sum()])
+        mean_pp = sums[0] / sums[1] if sums[1] else 1.0
+        mean_pw = sums[2] / sums[3] if sums[3] else 1.0
         contacts = {
             "contacts/i": np.concatenate([gid[c.a[pp]], gid[c.wp[pw]]]).astype(np.int64),
             "contacts/j": np.concatenate([gid[c.b[pp]], -1 - c.ww[pw]]).astype(np.int64),
             "contacts/force": np.concatenate([s.P[pp], s.Pw[pw]]),
+            "contacts/fbar": np.concatenate([s.P[pp] / mean_pp, s.Pw[pw] / mean_pw]),
             "contacts/overlap": np.concatenate([s.gamma[pp], s.gamma_w[pw]]),
             "contacts/gamma_nl": np.concatenate([gnl[pp], gnlw[pw]]),
             "contacts/radius": np.concatenate([a_pp[pp], a_pw[pw]]),
+            "contacts/normal": np.concatenate([n_pp, n_pw]),
+            "contacts/point": np.concatenate([point_pp, point_pw]),
         }
-        return x_block, contacts
+        return particles, contacts
 
     def write_step(self, step: int, attrs: dict, ev, wall_forces, wall_points,
                    gnl_pp=None, gnl_pw=None, keep=True):
-        x_block, contacts = self.step_data(ev, gnl_pp, gnl_pw)
+        particles, contacts = self.step_data(ev, gnl_pp, gnl_pw)
         small = {"walls/force": wall_forces, "walls/point": wall_points}
         attrs = {**attrs, "step": step, "scene_hash": self.scene.hash}
-        self._write_frame(self.out / "checkpoint.h5", attrs, {"particles/x": x_block},
+        self._write_frame(self.out / "checkpoint.h5", attrs,
+                          {"particles/x": particles["particles/x"]},
                           {k: v for k, v in contacts.items()
                            if k in ("contacts/i", "contacts/j", "contacts/gamma_nl")}, {})
         if keep:
             if not self.write_contacts:
                 contacts = {}
             name = f"step_{step:06d}.h5"
-            self._write_frame(self.out / "steps" / name, attrs, {"particles/x": x_block},
-                              contacts, small)
+            self._write_frame(self.out / "steps" / name, attrs, particles, contacts, small)
             self.written.append(step)
             self._write_master()
 
@@ -250,9 +279,19 @@ class ResultWriter:
             g = f.create_group("particles")
             g["radius"] = sysm.r[sysm.part.petsc_of_gid]
             g["species"] = sysm.species[sysm.part.petsc_of_gid]
+            m = f.create_group("materials")
+            m["E"] = [mat.E for mat in sysm.materials]
+            m["nu"] = [mat.nu for mat in sysm.materials]
             w = f.create_group("walls")
             w.attrs["names"] = self.wall_names
             w.attrs["types"] = [wl.kind for wl in sysm.walls]
+            w["direction"] = np.array([wl.axis for wl in sysm.walls])
+            w["radius"] = np.array([getattr(wl, "radius", np.nan) for wl in sysm.walls])
+            if self.die is not None:
+                d = f.create_group("die")
+                d.attrs["radius"] = self.die.radius
+                d.attrs["center"] = list(self.die.center)
+                d.attrs["bottom"] = self.die.bottom
             steps = f.create_group("steps")
             for k in self.written:
                 steps[str(k)] = h5py.ExternalLink(f"steps/step_{k:06d}.h5", "/")

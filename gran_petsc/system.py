@@ -32,6 +32,7 @@ class Evaluation:
     f_mean: float          # mean force over force-carrying contacts (global)
     n_active: float        # number of force-carrying contacts (global)
     g_max: float           # max |net force| on a particle (global)
+    g_norm: float          # 2-norm of the net forces (global)
     finite: bool
     valid: bool            # False: a particle left the Verlet skin; the list may miss contacts
     f_floor: float         # force of an overlap of -gran_overlap_floor x R: counts as zero
@@ -125,13 +126,14 @@ class ParticleSystem:
             state = c.forces(*geom)
         grad = c.gradient(state)
         fsum, cnt = c.force_sums(state)
-        gmax = float(np.sqrt(np.einsum("ij,ij->i", grad, grad).max())) if len(grad) else 0.0
+        g2 = np.einsum("ij,ij->i", grad, grad)
+        gmax = float(np.sqrt(g2.max())) if len(grad) else 0.0
         finite = bool(np.isfinite(gmax) and np.isfinite(fsum))
         stale = c.nl.max_displacement(x[:self.n_owned]) > 0.5 * self.margin
-        sums = self.part.sum_array([fsum, cnt, 0.0 if finite else 1.0, float(stale)])
+        sums = self.part.sum_array([fsum, cnt, 0.0 if finite else 1.0, float(stale), g2.sum()])
         gmax = self.part.max(gmax if np.isfinite(gmax) else np.inf)
         ev = Evaluation(x, state, grad, sums[0] / sums[1] if sums[1] else 0.0, sums[1], gmax,
-                        sums[2] == 0, sums[3] == 0, self.f_floor)
+                        float(np.sqrt(sums[4])), sums[2] == 0, sums[3] == 0, self.f_floor)
         self._cache = ([ev] + self._cache)[:2]
         EV_CONTACT.end()
         return ev
