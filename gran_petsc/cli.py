@@ -62,6 +62,18 @@ def make_parser():
     r.add_argument("--overwrite", action="store_true",
                    help="replace a previous result in --out")
     r.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    v = sub.add_parser("view", help="render the paper's Fig. 8 force-network view (ParaView)")
+    v.add_argument("dir", help="result directory")
+    v.add_argument("--png", required=True, help="output image")
+    v.add_argument("--step", type=int, default=None,
+                   help="load step number (as in summary.csv; default: last written)")
+    v.add_argument("--threshold", type=float, default=2.5,
+                   help="show contacts with normalized force above this (default 2.5)")
+    v.add_argument("--size", default="1200x900", help="image size WxH")
+    e = sub.add_parser("export", help="export steps as VTU files (meshio / VTK tools)")
+    e.add_argument("dir", help="result directory")
+    e.add_argument("--vtu", required=True, metavar="OUTDIR", help="where to write the VTU files")
+    e.add_argument("--steps", default=None, help="comma-separated step numbers (default: all)")
     sub.add_parser("options", help="list gran-petsc's own PETSc options")
     sub.add_parser("scene-keys", help="print the scene key reference (markdown)")
     return p
@@ -80,6 +92,8 @@ def main(argv=None) -> int:
 
         print(scene_reference())
         return 0
+    if args.command in ("view", "export"):
+        return _serial_command(args)
 
     import petsc4py
 
@@ -119,6 +133,31 @@ def main(argv=None) -> int:
             MPI.COMM_WORLD.Abort(EXIT_INTERNAL)
         return EXIT_INTERNAL
     return 0
+
+
+def _serial_command(args) -> int:
+    """Commands that only read a result directory: no PETSc, no MPI."""
+    from gran_petsc.errors import UserError
+
+    try:
+        if args.command == "view":
+            from gran_petsc.view import view
+
+            return view(args.dir, args.png, step=args.step, threshold=args.threshold,
+                        size=args.size)
+        from gran_petsc.export import export_vtu
+
+        steps = None
+        if args.steps:
+            try:
+                steps = [int(s) for s in args.steps.split(",")]
+            except ValueError:
+                raise UserError(f"--steps {args.steps!r}: expected comma-separated integers")
+        export_vtu(args.dir, args.vtu, steps=steps)
+        return 0
+    except UserError as e:
+        sys.stderr.write(f"gran-petsc: error: {e}\n")
+        return EXIT_USER
 
 
 def _collective_exit(comm, msg, code, debug, wait=5.0):

@@ -8,6 +8,8 @@ Layout (README "Output"):
   steps/step_<k>.h5 /particles/x, /walls/{force,point}, /contacts/{i,j,force,overlap,gamma_nl,
                     radius}; attrs step, rho, complete
   checkpoint.h5     the last converged state (positions, gamma_NL), for --resume
+  results.xdmf      ParaView index over the step files (gran_petsc.xdmf), with side files
+                    steps/step_<k>_xdmf.h5 holding derived arrays (lines, wall geometry)
 
 Crash safety: every file is written under a temporary name and renamed into place only when
 complete, so a kill at any moment leaves only complete steps readable.  Each rank writes its
@@ -262,6 +264,10 @@ class ResultWriter:
             self._write_frame(self.out / "steps" / name, attrs, particles, contacts, small)
             self.written.append(step)
             self._write_master()
+            if self.comm.rank == 0:
+                from gran_petsc.xdmf import write_xdmf
+
+                write_xdmf(self.out, self.written)
 
     def _write_master(self):
         if self.comm.rank != 0:

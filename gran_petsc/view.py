@@ -9,6 +9,7 @@ single colour.
 from __future__ import annotations
 
 import os
+import random
 import shutil
 import subprocess
 import sys
@@ -37,17 +38,19 @@ def pvbatch_command(script, args=(), pvbatch=None, xvfb=None) -> list[str]:
         pvbatch, xvfb = find_paraview()
     cmd = [pvbatch, str(script), *map(str, args)]
     if xvfb:
-        cmd = [xvfb, "-a", "-s", XVFB_SCREEN] + cmd
+        # -a searches a free display from -n on; a random start avoids racing other
+        # xvfb-run -a calls (which all start at :99) for the same display
+        cmd = [xvfb, "-a", "-n", str(random.randint(100, 30000)), "-s", XVFB_SCREEN] + cmd
     return cmd
 
 
-def run_pvbatch(script, args=(), timeout=600, retries=1) -> subprocess.CompletedProcess:
-    """Run a ParaView Python script headless; retried once when the X server went away
-    under it (xvfb-run -a can race another Xvfb starting at the same moment)."""
-    cmd = pvbatch_command(script, args)
+def run_pvbatch(script, args=(), timeout=600, retries=2) -> subprocess.CompletedProcess:
+    """Run a ParaView Python script headless; retried when the X server went away under it
+    (xvfb-run -a can race another Xvfb starting at the same moment)."""
     env = dict(os.environ)
     env.pop("PYTHONPATH", None)        # pvbatch has its own Python; do not mix in the venv's
     for attempt in range(retries + 1):
+        cmd = pvbatch_command(script, args)
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
         out = p.stdout + p.stderr
         if p.returncode == 0 or not ("bad X server connection" in out

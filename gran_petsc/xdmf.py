@@ -268,24 +268,31 @@ def _build_side(out_dir: Path, k: int, ref_k: int, master: dict):
     side = side_file(out_dir, k)
     tmp = side.with_name("." + side.name + ".tmp")
     with h5py.File(tmp, "w") as g:
+
+        def put(name, v):
+            v = np.asarray(v)
+            big = v.size >= 1024            # compress (cheap; the index arrays shrink ~20x)
+            g.create_dataset(name, data=v, **({"compression": "gzip", "compression_opts": 1,
+                                              "shuffle": True} if big else {}))
+
         g.attrs["version"] = SIDE_VERSION
         g.attrs["source_size"], g.attrs["source_mtime_ns"] = key
         g.attrs["ref_step"] = ref_k
-        g["particles/vertex"] = np.arange(n, dtype=np.int32)
+        put("particles/vertex", np.arange(n, dtype=np.int32))
         fmax = np.zeros(n)
         if has_c:
             m = len(ci)
             pp = cj >= 0
-            g["contacts/points"] = contact_segments(x, ci, cj, cpoint).reshape(-1, 3)
-            g["contacts/cells"] = np.arange(2 * m, dtype=np.int32).reshape(m, 2)
-            g["contacts/type"] = (~pp).astype(np.uint8)
+            put("contacts/points", contact_segments(x, ci, cj, cpoint).reshape(-1, 3))
+            put("contacts/cells", np.arange(2 * m, dtype=np.int32).reshape(m, 2))
+            put("contacts/type", (~pp).astype(np.uint8))
             np.maximum.at(fmax, ci, fbar)
             np.maximum.at(fmax, cj[pp], fbar[pp])
-        g["particles/fbar_max"] = fmax
+        put("particles/fbar_max", fmax)
         for name, v in wg.items():
-            g["walls/" + name] = v
+            put("walls/" + name, v)
         if wforce is not None and len(wg["quad_wall"]):
-            g["walls/quad_force"] = wforce[wg["quad_wall"]]
+            put("walls/quad_force", wforce[wg["quad_wall"]])
     os.replace(tmp, side)
     return key
 

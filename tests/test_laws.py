@@ -68,7 +68,8 @@ def _cluster(seed=3):
 @pytest.mark.parametrize("mat_type", ["aij", "baij"])
 def test_stiffness_matches_finite_differences(mat_type):
     bed, walls, mats = _cluster()
-    s = ParticleSystem(MPI.COMM_WORLD, bed, mats, walls, skin=2.0, mat_type=mat_type)
+    s = ParticleSystem(MPI.COMM_WORLD, bed, mats, walls, skin=2.0, mat_type=mat_type,
+                       stiffness="exact")
     s.rebuild()
     ev = s.evaluate()
     assert (ev.state.P > 0).sum() >= 5 and (ev.state.Pw > 0).sum() >= 2

@@ -183,6 +183,8 @@ def main(argv=None):
         except Exception:
             pass
         crange = pts.PointData[args.color].GetRange()
+        if crange[1] - crange[0] <= 1e-6 * max(abs(crange[1]), 1e-30):   # all equal
+            crange = (0.99 * crange[0], 1.01 * crange[1] + 1e-30)
         lut.RescaleTransferFunction(crange[0], crange[1])
         td.SetScalarBarVisibility(view, True)
         bar = ps.GetScalarBar(lut, view)
@@ -238,9 +240,10 @@ def main(argv=None):
         pd.Opacity = 0.1
 
     # caption
-    tlabel = f"rho = {times[idx]:.4f}" if kind == "rho" else f"step {steps[idx]}"
+    tlabel = (f"rho = {times[idx]:.4f}   (step {steps[idx]})" if kind == "rho"
+              else f"step {steps[idx]}")
     txt = ps.Text(registrationName="caption")
-    txt.Text = (f"{tlabel}   (step {steps[idx]})   f/<f> > {args.threshold:g}: "
+    txt.Text = (f"{tlabel}   f/<f> > {args.threshold:g}: "
                 f"{n_strong} contacts, {n_involved} particles")
     xd = ps.Show(txt, view)
     xd.Color = [0.1, 0.1, 0.1]
@@ -259,8 +262,7 @@ def main(argv=None):
     view.CameraViewAngle = 30
     ps.ResetCamera(view)
     view.CameraParallelProjection = 0
-    cam = ps.GetActiveCamera()
-    cam.Dolly(1.1)
+    view.GetActiveCamera().Dolly(1.1)
 
     ps.Render(view)
     png = os.path.abspath(args.png)

@@ -1,0 +1,92 @@
+"""A few hundred particles in a small die: punch balance, per-particle force balance, and the
+same result on 1, 2 and 3 ranks (3 oversubscribed on 2 cores)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import read_summary, run_scene
+
+BED = Path(__file__).parent / "data" / "bed_jammed_500.csv"
+SCENE = f"""
+[material]
+E = 7000.0
+nu = 0.35
+[particles]
+file = "{BED}"
+max_overlap = 0.5
+[die]
+radius = 1.0
+bottom = 0.0
+height = 2.100134408602151
+final_density = 0.626
+[load]
+steps = 3
+[solver]
+tolerance = 1e-8
+"""
+
+
+def _contacts(out, k):
+    import h5py
+
+    with h5py.File(Path(out) / "results.h5") as f:
+        s = f[f"steps/{k}"]
+        c = {n: s[f"contacts/{n}"][...] for n in ("i", "j", "force", "normal")}
+        c["walls"] = s["walls/force"][...]
+        c["n"] = f.attrs["n_particles"]
+    return c
+
+
+def _by_pair(c):
+    i, j = c["i"], c["j"]
+    lo = np.where(j >= 0, np.minimum(i, j), i)
+    hi = np.where(j >= 0, np.maximum(i, j), j)
+    return {(a, b): p for a, b, p in zip(lo, hi, c["force"])}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    out = {}
+    for np_ in (1, 2, 3):
+        d = tmp_path_factory.mktemp(f"die{np_}")
+        out[np_], _ = run_scene(d, SCENE, np_=np_, timeout=600)
+    return out
+
+
+def test_punch_forces_balance_and_particles_in_equilibrium(runs):
+    out = runs[1]
+    for row in read_summary(out)[1:]:
+        assert float(row["p_top"]) > 1.0
+        assert float(row["p_top"]) == pytest.approx(float(row["p_bottom"]), rel=1e-6)
+        assert float(row["residual"]) < 1e-8
+    c = _contacts(out, 3)
+    f = c["force"][:, None] * c["normal"]          # force on i, along the j -> i normal
+    net = np.zeros((c["n"], 3))
+    np.add.at(net, c["i"], f)
+    pp = c["j"] >= 0
+    np.add.at(net, c["j"][pp], -f[pp])
+    assert np.abs(net).max() < 1e-7 * c["force"].mean()
+    # walls take exactly what the particles push: force on walls = - wall-contact forces
+    for w in range(3):
+        on = c["j"] == -1 - w
+        assert np.allclose(c["walls"][w], -f[on].sum(axis=0), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("np_", [2, 3])
+def test_same_result_on_any_rank_count(runs, np_):
+    s1, sn = read_summary(runs[1]), read_summary(runs[np_])
+    for a, b in zip(s1, sn):
+        for key in ("p_top", "p_bottom", "p_wall"):
+            if a[key]:
+                assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-6)
+    for k in (1, 3):
+        ca, cb = _contacts(runs[1], k), _contacts(runs[np_], k)
+        assert np.allclose(ca["walls"], cb["walls"], rtol=0, atol=1e-6 * np.abs(ca["walls"]).max())
+        A, B = _by_pair(ca), _by_pair(cb)
+        fm = ca["force"].mean()
+        # same contact network: every contact force agrees to 1e-4 of the mean force
+        # (a contact missing on one side counts as force 0)
+        diff = max(abs(A.get(q, 0.0) - B.get(q, 0.0)) for q in set(A) | set(B))
+        assert diff < 1e-4 * fm
