@@ -20,6 +20,7 @@ from gran_petsc.postprocess import statistics as S  # noqa: E402
 
 COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 STYLES = ["-", "--", ":", "-."]
+MIN_BIN = 5
 
 
 def _c(k):
@@ -176,20 +177,25 @@ def fig_pressures(analyses, out, dpi, figures):
                 a2.loglog(d[ok], p[ok], mk, ms=3, mfc="none", color=_c(k))
             if res is not None and res.ok:
                 rr = np.linspace(rc + 1e-6, rho.max(), 300)
+                rr_log = np.geomspace(max(0.5 * (rho.min() - rc), 1e-6), rho.max() - rc, 200)
                 vals = {**res.fixed, **res.values}
                 y = F.eq6(rr, rc, vals["K_H"], vals["beta_H"], vals.get("K_NL", 0.0),
                           vals.get("beta_NL", 2.0))
                 lab = ", ".join(f"{n}={vals[n]:.4g}" for n in res.names)
-                a1.plot(rr, y, ls, color=_c(k), lw=1, label=f"Eq. 6 {lab}")
-                a2.loglog(rr - rc, y, ls, color=_c(k), lw=1)
+                a1.plot(rr, y, ls, color=_c(k), lw=1,
+                        label=None if col == "p_bottom" else f"Eq. 6 {name}: {lab}")
+                y2 = F.eq6(rc + rr_log, rc, vals["K_H"], vals["beta_H"], vals.get("K_NL", 0.0),
+                           vals.get("beta_NL", 2.0))
+                a2.loglog(rr_log, y2, ls, color=_c(k), lw=1)
         if math.isfinite(rc) and math.isfinite(an.run.E0):
             rho = s["rho"][np.isfinite(s["rho"])]
             if len(rho):
                 rr = np.linspace(rc + 1e-6, rho.max(), 200)
                 k7 = F.eq7_k_h(an.run.E0, an.run.nu0)
-                a1.plot(rr, k7 * (rr - rc) ** 1.5, ":", color="gray", lw=1,
-                        label=f"Eq. 7: K_H={k7:.0f} MPa, β=3/2" if k == 0 else None)
-                a2.loglog(rr - rc, k7 * (rr - rc) ** 1.5, ":", color="gray", lw=1)
+                a1.plot(rr, k7 * (rr - rc) ** 1.5, ":", color=_c(k), lw=1,
+                        label=f"Eq. 7: K_H={k7:.0f} MPa, β=3/2")
+                dd = np.geomspace(max(0.5 * (rho.min() - rc), 1e-6), rho.max() - rc, 100)
+                a2.loglog(dd, k7 * dd ** 1.5, ":", color=_c(k), lw=1)
     a1.set_xlabel("ρ")
     a1.set_ylabel("pressure (MPa)")
     a1.legend(fontsize=6)
@@ -213,11 +219,13 @@ def _density_panel(ax, x, fit, kind, color, mk, label):
     dens = counts / (len(x) * w)
     ok = counts > 0
     ax.semilogy(c[ok], dens[ok], mk, ms=4, mfc="none", color=color, label=f"{label} (n={len(x)})")
+    ax._pp_floor = min(getattr(ax, "_pp_floor", np.inf), dens[ok].min() / 5.0)
     if fit is not None and fit.ok:
         xx, pdf = F.density_curve(fit, kind, edges[-1])
         pars = ", ".join(f"{n}={fit[n]:.3g}" for n in fit.names)
         ax.semilogy(xx, pdf, "-" if mk == "o" else "--", color=color, lw=1,
                     label=f"fit {pars}")
+    ax.set_ylim(bottom=ax._pp_floor)
 
 
 def fig_force_pdf(analyses, out, dpi, figures):
@@ -329,11 +337,13 @@ def fig_wall_distance(analyses, out, dpi, figures):
             if ch.wall_edges is None:
                 continue
             c = 0.5 * (ch.wall_edges[1:] + ch.wall_edges[:-1]) / an.run.mean_radius
-            ax.plot(c, ch.wall_z, ls, marker="o", ms=3, color=_c(q),
+            ok = ch.wall_count >= MIN_BIN   # bins with too few particles are not drawn
+            ax.plot(c[ok], ch.wall_z[ok], ls, marker="o", ms=3, color=_c(q),
                     label=f"{an.label} ρ={ch.rho:.3f} Z (PP)")
-            ax.plot(c, ch.wall_ztot, ls, marker="x", ms=3, color=_c(q), alpha=0.5,
+            ax.plot(c[ok], ch.wall_ztot[ok], ls, marker="x", ms=3, color=_c(q), alpha=0.5,
                     label=f"{an.label} ρ={ch.rho:.3f} Z incl. wall")
-    ax.set_xlabel("distance of centre from die wall / R")
+    ax.set_xlabel(f"distance of centre from die wall / R (bins of R/2 with >= {MIN_BIN} "
+                  "particles)")
     ax.set_ylabel("mean Z")
     if ax.has_data():
         ax.legend(fontsize=6)

@@ -316,6 +316,35 @@ def fit_eq6_hertz(rho, sigma, rho_c):
     return _finish("Eq. 6 (Hertz)", names, popt, pcov, n, rss, {"rho_c": rho_c}, at)
 
 
+def fit_eq6_free(rho, sigma, rho_c_min=RHO_C_MIN):
+    """Diagnostic, not the paper's procedure: sigma = K_H (rho - rho_c)^beta_H with rho_c
+    free too (the pressure's own jamming density), params rho_c, K_H, beta_H."""
+    names = ["rho_c", "K_H", "beta_H"]
+    rho, sigma = _clean(rho, sigma)
+    n = len(rho)
+    if n < len(names) + 1 or np.ptp(rho) <= 0:
+        return _na("Eq. 6 (rho_c free)", names, n)
+    rmin = rho.min()
+    lo_rc = min(rho_c_min, rmin - 1e-3)
+    best = None
+    for rc in np.linspace(lo_rc, rmin - 1e-4 * (rmin - lo_rc), 60):
+        b = _power_fit(rho - rc, sigma, 0.2, 5.0)
+        if b is not None and (best is None or b[0] < best[0]):
+            best = (b[0], rc, b[1], b[2])
+    if best is None:
+        return _na("Eq. 6 (rho_c free)", names, n, "n/a (fit failed)")
+
+    def f(x, rc, k, b):
+        return k * np.maximum(x - rc, 0.0) ** b
+
+    try:
+        popt, pcov, rss, at = _curve_fit(f, rho, sigma, best[1:],
+                                         ([lo_rc, -np.inf, 0.05], [rmin - 1e-9, np.inf, 10.0]))
+    except (RuntimeError, ValueError) as e:
+        return _na("Eq. 6 (rho_c free)", names, n, f"n/a (fit failed: {e})")
+    return _finish("Eq. 6 (rho_c free)", names, popt, pcov, n, rss, at_bound=at)
+
+
 def fit_eq6_nonlocal(rho, sigma, rho_c, k_h, beta_h):
     """Eq. 6 with K_H, beta_H fixed (from a Hertz run): fit K_NL, beta_NL."""
     names = ["K_NL", "beta_NL"]
@@ -361,6 +390,13 @@ def pw_reduction(alpha):
 _S_GRID = {}
 
 
+def _pow0(u, e):
+    """u**e with 0**0 = 1 and 0**e = 0 for e > 0 (u >= 0)."""
+    if e == 0:
+        return np.ones_like(u)
+    return np.where(u > 0, u, 0.0) ** e
+
+
 def _grid(gamma, umax, m=2000):
     """Grid on [0, umax] dense enough near 0 for u^(gamma-1) (gamma < 1): u = umax s^(1/g)."""
     s = _S_GRID.get(m)
@@ -377,7 +413,7 @@ def _eq8_cdf_table(alpha, gamma, lam, f0, umax):
     t = u ** g
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         expo = -(lam ** alpha) * np.abs(u - f0) ** alpha
-        h = np.exp(np.maximum(expo, -745.0)) * np.where(u > 0, u, 1.0) ** (gamma - g)
+        h = np.exp(np.maximum(expo, -745.0)) * _pow0(u, gamma - g)
     h[~np.isfinite(h)] = 0.0
     c = np.concatenate([[0.0], np.cumsum(0.5 * (h[1:] + h[:-1]) * np.diff(t))])
     tot = c[-1]
@@ -386,17 +422,19 @@ def _eq8_cdf_table(alpha, gamma, lam, f0, umax):
     return u, c / tot
 
 
-def _umax(alpha, lam, f0, data_max):
+def _umax(alpha, lam, f0, data_max=None):
+    """Upper end of the integration grid: beyond it the density is below exp(-40) of its
+    scale (the data range does not matter: the CDF is 1 past the grid)."""
     lam = max(lam, 1e-6)
     width = (40.0 ** (1.0 / alpha)) / lam
-    return max(1.5 * data_max, max(f0, 0.0) + width, 1e-9)
+    return max(f0, 0.0) + width
 
 
 def _eq8_norm(alpha, gamma, lam, f0, umax):
     u, g = _grid(gamma, umax)
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         h = np.exp(np.maximum(-(lam ** alpha) * np.abs(u - f0) ** alpha, -745.0)) \
-            * np.where(u > 0, u, 1.0) ** (gamma - g)
+            * _pow0(u, gamma - g)
     return np.trapz(h, u ** g) / g
 
 

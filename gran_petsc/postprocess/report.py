@@ -105,6 +105,7 @@ class RunAnalysis:
     eq5_mom: F.FitResult = None
     eq6: dict = field(default_factory=dict)        # pressure -> FitResult (Hertz or nonlocal)
     eq6_ref: str = ""
+    eq6_free: dict = field(default_factory=dict)   # pressure -> diagnostic fit, rho_c free
     gr_min: float = float("nan")
     seconds: float = 0.0
     z_source: str = "results.h5"
@@ -219,7 +220,7 @@ def analyze_run(run: Run, opt: Options, chosen_steps=None) -> RunAnalysis:
         rec["z_mean"] = grid[ie, ig]
         rec["z_var"] = float(zb.var()) if len(zb) else float("nan")
         rec["z_mean_all"] = float(z.mean()) if n else float("nan")
-        nbm, pm, nm = S.binomial_from_moments(zb)
+        nbm, pm, _ = S.binomial_from_moments(zb)
         rec["nbar_moments"], rec["p_moments"] = nbm, pm
         rec["n_pp"] = int((pp & active).sum())
         rec["n_pw"] = int((pw & active).sum())
@@ -275,12 +276,19 @@ def analyze_run(run: Run, opt: Options, chosen_steps=None) -> RunAnalysis:
         an.sens_eps, an.sens_gap = arr[:, :, ig], arr[:, ie, :]
     zs = an.per_step.get("z_mean")
     if zs is None or not np.any(np.isfinite(zs)):
-        # no contact data: fall back to summary.csv's z_mean (the run's own eps_tol and gap)
+        # no contact data: fall back to summary.csv's z_mean (the run's own eps_tol and gap);
+        # the per-step series become the summary rows, h5-based columns mapped by step
         sm = run.summary
-        an.per_step.setdefault("step", sm["step"])
-        an.per_step["rho"] = sm["rho"]
-        an.per_step["step"] = sm["step"]
-        an.per_step["z_mean"] = sm["z_mean"]
+        old = an.per_step
+        pos = {int(k): q for q, k in enumerate(old.get("step", []))}
+        new = {"step": sm["step"], "rho": sm["rho"], "z_mean": sm["z_mean"]}
+        for name, col in old.items():
+            if name in new:
+                continue
+            new[name] = np.array([col[pos[int(k)]] if int(k) in pos else np.nan
+                                  for k in sm["step"]], float)
+        an.per_step = new
+        an.sens_eps = an.sens_gap = None
         an.z_source = "summary.csv (no contact data in results.h5)"
         run.notes.append("Z-bar taken from summary.csv: results.h5 holds no contacts")
     ps = an.per_step
@@ -322,6 +330,7 @@ def fit_pressures(analyses):
             for col in PRESSURES:
                 rho, p = _pressure_data(an.run, col)
                 an.eq6[col] = F.fit_eq6_hertz(rho, p, rc)
+                an.eq6_free[col] = F.fit_eq6_free(rho, p)
     for an in analyses:
         if an.run.model == "hertz":
             continue
@@ -360,7 +369,7 @@ def _write_csv(path: Path, rows, columns=None):
 
 def _cell(v):
     if isinstance(v, (float, np.floating)):
-        return "" if not math.isfinite(v) else f"{float(v):.8g}"
+        return "" if not math.isfinite(v) else f"{float(v):.10g}"
     if isinstance(v, (np.integer,)):
         return int(v)
     return v
@@ -403,6 +412,8 @@ def write_tables(analyses, out: Path):
                     1.5 if r["parameter"] == "beta_H" and kind == "punch" else "")
                 r["paper"] = (pv or {}).get(kind, {}).get(r["parameter"], "")
                 rows.append(r)
+        for col, res in an.eq6_free.items():
+            rows += res.rows(run=an.label, model=an.run.model, nu=an.run.nu0, pressure=col)
     cols = ["run", "model", "nu", "pressure", "law", "parameter", "value", "stderr",
             "ci95_low", "ci95_high", "n", "dof", "status", "eq7_K_H", "paper"]
     files["fit_pressure"] = _write_csv(out / "fit_pressure.csv", rows, cols)
@@ -512,7 +523,8 @@ def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds):
     L.append("Z counts particle–particle contacts with (γ + γ_NL)_+/(R_i+R_j) > eps_tol; "
              "Z̄ is the mean over bulk particles (centre farther than Gap from every wall "
              "surface), rattlers included. Fit of Eq. 3, Z̄ − Z̄c = Z̄0 (ρ − ρc)^θ, all four "
-             "parameters free (ρc < the smallest ρ of the run).\n")
+             "parameters free (ρc in [0.5, smallest ρ of the run); a parameter that ends on "
+             "its bound is marked 'at bound': ill-determined by the data).\n")
     for an in analyses:
         pv = (paper_values(an.run.nu0) or {}) if an.run.model == "hertz" else {}
         L.append(f"**{an.title}** — Eq. 3 (Z̄ from {an.z_source}, {an.eq3.n} points)\n")
@@ -595,9 +607,17 @@ def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds):
                 if k != "rho_c":
                     rows.append([col, k, f"{_p(v)} (fixed)", "—", _p(pv.get(kind, {}).get(k))])
         note = f" — {an.eq6_ref}" if an.eq6_ref else ""
-        L.append(f"**{an.title}** (ρc = {_p(an.eq3.get('rho_c'))}){note}\n")
+        warn = " (ρc at the bound of its range: ill-determined by Z̄ alone)" \
+            if "rho_c" in an.eq3.at_bound else ""
+        L.append(f"**{an.title}** (ρc = {_p(an.eq3.get('rho_c'))} from Eq. 3{warn}){note}\n")
         L.append(_md_table(["pressure", "parameter", "fitted [95 % CI]", "Eq. 7", "paper"],
                            rows) + "\n")
+        if an.eq6_free:
+            L.append("Diagnostic (not the paper's procedure): the Hertz term with ρc free, "
+                     "i.e. the jamming density seen by the pressure itself:\n")
+            rows = [[col, k, res.fmt(k)] for col, res in an.eq6_free.items()
+                    for k in res.names]
+            L.append(_md_table(["pressure", "parameter", "fitted [95 % CI]"], rows) + "\n")
 
     # 4. forces
     L.append("## 4. Contact-force distributions (paper Figs. 6, 7)\n")
@@ -607,7 +627,8 @@ def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds):
              "exp(−λ^α |f̄ − f0|^α), to the histogram (bin probabilities of the numerically "
              "normalised law, Poisson weights), with Eq. 9 for PP (f0 = √(α−1), "
              "λ = √α − 1/2) and Eq. 10 for PW (f0 = α − 1, γ = 1). "
-             f"Paper: {PAPER_FORCES}. Every stored step is fitted (per_step.csv, Fig. 7).\n")
+             f"Paper: {PAPER_FORCES}. The fits are repeated on every stored step (at most "
+             f"{opt.series_steps}, evenly spread) for per_step.csv and Fig. 7.\n")
     rows = []
     for an in analyses:
         for ch in an.chosen:

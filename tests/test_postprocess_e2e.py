@@ -1,0 +1,243 @@
+"""End to end: a tiny real run of the solver (500 spheres, 6 steps), then ./postprocess on it:
+every figure and table is produced, summary.md holds the fitted tables, the numbers agree with
+the solver's own summary, comparison mode, short runs and bad inputs."""
+
+import csv
+import math
+import shutil
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from conftest import ENV, GRAN, ROOT
+
+BED = ROOT / "tests" / "data" / "bed_jammed_500.csv"
+SCENE = f"""[material]
+E = 7000.0
+nu = 0.35
+[particles]
+file = "{BED}"
+max_overlap = 0.5
+[die]
+radius = 1.0
+bottom = 0.0
+height = 2.100134408602151
+final_density = 0.66
+[load]
+steps = 6
+"""
+FIGURES = ["fig3_coordination.png", "fig3_z_distribution.png", "fig3_neighbors.png",
+           "fig4_sensitivity.png", "fig5_pressures.png", "fig6_force_pdf.png",
+           "fig7_force_params.png", "fig9_radius_pdf.png", "fabric.png", "rattlers.png",
+           "z_vs_wall_distance.png"]
+TABLES = ["per_step.csv", "fit_coordination.csv", "fit_pressure.csv", "fit_forces.csv",
+          "fit_radii.csv", "z_distribution.csv", "sensitivity.csv", "z_vs_wall_distance.csv"]
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _pp(*args, launcher=False, timeout=120):
+    cmd = ([str(ROOT / "postprocess")] if launcher else
+           [sys.executable, "-m", "gran_petsc.postprocess"]) + [str(a) for a in args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=ENV,
+                          cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("pp_e2e")
+    (tmp / "scene.toml").write_text(SCENE)
+    out = tmp / "hertz"
+    p = subprocess.run([GRAN, "run", str(tmp / "scene.toml"), "--out", str(out),
+                        "-gran_max_it", "1000"], capture_output=True, text=True, timeout=300,
+                       env=ENV)
+    # A solver failure (exit 3) keeps the converged steps: enough for the postprocessor as long
+    # as most of the 6 load steps are there.
+    n_rows = len(_rows(out / "summary.csv")) if (out / "summary.csv").exists() else 0
+    assert p.returncode == 0 or (p.returncode == 3 and n_rows >= 5), p.stdout + p.stderr
+    return out
+
+
+def _last_step(run_dir):
+    return int(_rows(run_dir / "summary.csv")[-1]["step"])
+
+
+@pytest.fixture(scope="module")
+def processed(run_dir):
+    p = _pp(run_dir, launcher=True)
+    assert p.returncode == 0, p.stdout + p.stderr
+    return run_dir / "figures"
+
+
+def test_all_figures_and_tables_written(processed):
+    for name in FIGURES:
+        f = processed / name
+        assert f.exists(), name
+        data = f.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
+    for name in TABLES:
+        rows = _rows(processed / name)
+        assert len(rows) >= 1, name
+    md = (processed / "summary.md").read_text()
+    for name in FIGURES + TABLES:
+        assert f"`{name}`" in md
+
+
+def test_summary_md_holds_fitted_tables(processed):
+    md = (processed / "summary.md").read_text()
+    assert "| parameter | fitted [95 % CI] | paper (Hertz) |" in md
+    for line in ("| rho_c |", "| Z_c |", "| Z_0 |", "| theta |"):
+        assert line in md
+    assert "0.5878" in md and "5.372" in md        # paper values next to the fit
+    assert "| p_top | K_H |" in md and "| 1270 |" in md   # Eq. 7 for E=7000, nu=0.35
+    assert "1.2·(R_i + R_j)" in md                  # documented neighbour definition
+    # the fitted rho_c row carries a number and an interval
+    row = next(line for line in md.splitlines() if line.startswith("| rho_c |"))
+    val = float(row.split("|")[2].split("[")[0])
+    assert 0.5 <= val <= 0.62
+
+
+def test_numbers_agree_with_the_solver(run_dir, processed):
+    """Z-bar recomputed from the contacts (eps 0.005 %, Gap 4R) equals the solver's z_mean;
+    the fits in the CSV have finite values inside their intervals."""
+    summ = {int(r["step"]): r for r in _rows(run_dir / "summary.csv")}
+    per = _rows(processed / "per_step.csv")
+    assert len(per) == len(summ) >= 5
+    for r in per:
+        k = int(float(r["step"]))
+        assert float(r["z_mean"]) == pytest.approx(float(summ[k]["z_mean"]), abs=1e-8)
+        assert float(r["rho"]) == pytest.approx(float(summ[k]["rho"]), abs=1e-12)
+        assert 0.0 < float(r["fabric_e3"]) <= 1 / 3 <= float(r["fabric_e1"]) < 1.0
+        assert float(r["nbar_geo"]) > float(r["z_mean"])
+    fits = _rows(processed / "fit_coordination.csv")
+    eq3 = {r["parameter"]: r for r in fits if r["law"] == "Eq. 3"}
+    assert set(eq3) == {"rho_c", "Z_c", "Z_0", "theta"}
+    for r in eq3.values():
+        assert r["status"] in ("ok", "at bound")
+        assert float(r["ci95_low"]) <= float(r["value"]) <= float(r["ci95_high"])
+    pres = [r for r in _rows(processed / "fit_pressure.csv") if r["law"] == "Eq. 6 (Hertz)"]
+    kh = [r for r in pres if r["parameter"] == "K_H" and r["pressure"] == "p_top"][0]
+    assert float(kh["eq7_K_H"]) == pytest.approx(7000 / (2 * math.pi * (1 - 0.35 ** 2)))
+    forces = _rows(processed / "fit_forces.csv")
+    assert {r["contacts"] for r in forces} == {"PP", "PW"}
+    alphas = [float(r["value"]) for r in forces if r["parameter"] == "alpha"
+              and r["status"] in ("ok", "at bound")]
+    assert len(alphas) >= 4 and all(0.3 <= a <= 6 for a in alphas)
+
+
+def test_independent_of_contact_order(run_dir, tmp_path):
+    """A result written at another rank count stores contacts in another order (and either
+    orientation): shuffle them and get the same statistics."""
+    from gran_petsc.postprocess import Options, analyze_run, open_run
+
+    cp = tmp_path / "shuffled"
+    shutil.copytree(run_dir, cp, ignore=shutil.ignore_patterns("figures"))
+    rng = np.random.default_rng(1)
+    for f in sorted((cp / "steps").glob("step_[0-9][0-9][0-9][0-9][0-9][0-9].h5")):
+        with h5py.File(f, "r+") as h:
+            c = h["contacts"]
+            m = len(c["i"])
+            perm = rng.permutation(m)
+            data = {k: c[k][...][perm] for k in c}
+            i, j = data["i"], data["j"]
+            sw = (j >= 0) & (rng.random(m) < 0.5)
+            i[sw], j[sw] = j[sw].copy(), i[sw].copy()
+            data["normal"][sw] *= -1
+            for k, v in data.items():
+                c[k][...] = v
+    opt = Options(figures=False)
+    a, b = analyze_run(open_run(run_dir), opt), analyze_run(open_run(cp), opt)
+    for key in ("z_mean", "z_var", "nbar_geo", "nbar_moments", "fabric_e1",
+                "force_fabric_anisotropy", "n_pp_bulk", "n_pw"):
+        assert np.allclose(a.per_step[key], b.per_step[key], rtol=1e-9, equal_nan=True), key
+    # fitted densities: the same histogram up to rounding of the mean force; optimiser tolerance
+    for key in ("pp_alpha", "pp_gamma", "pw_alpha", "pw_lambda"):
+        assert np.allclose(a.per_step[key], b.per_step[key], rtol=1e-4, equal_nan=True), key
+    assert a.eq3.values == pytest.approx(b.eq3.values, rel=1e-6)
+
+
+def test_comparison_mode_uses_hertz_constants(run_dir, tmp_path):
+    nl = tmp_path / "nonlocal"
+    shutil.copytree(run_dir, nl, ignore=shutil.ignore_patterns("figures"))
+    with h5py.File(nl / "results.h5", "r+") as h:
+        h.attrs["scene"] = str(h.attrs["scene"]) + '[model]\ncontact = "nonlocal"\n'
+    rows = _rows(nl / "summary.csv")
+    for r in rows:
+        for c in ("p_top", "p_bottom", "p_wall"):
+            r[c] = str(float(r[c]) * (1.0 + 2.0 * (float(r["rho"]) - 0.6)))
+    with open(nl / "summary.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    out = tmp_path / "cmp"
+    p = _pp(run_dir, nl, "--out", out, "--rho", "0.62,0.66")
+    assert p.returncode == 0, p.stderr
+    pres = _rows(out / "fit_pressure.csv")
+    hz = {r["pressure"]: r for r in pres if r["run"] == "hertz" and r["parameter"] == "K_H"
+          and r["law"] == "Eq. 6 (Hertz)"}
+    fixed = {r["pressure"]: r for r in pres if r["run"] == "nonlocal"
+             and r["parameter"] == "K_H" and r["status"] == "fixed"}
+    assert set(fixed) == {"p_top", "p_bottom", "p_wall"}
+    for col in fixed:
+        assert float(fixed[col]["value"]) == pytest.approx(float(hz[col]["value"]), rel=1e-7)
+    assert any(r["run"] == "nonlocal" and r["parameter"] == "K_NL" for r in pres)
+    md = (out / "summary.md").read_text()
+    assert "K_H, beta_H from Hertz run hertz" in md
+    steps = {(r["run"], r["step"]) for r in _rows(out / "fit_forces.csv")}
+    last = str(_last_step(run_dir))
+    assert steps == {("hertz", "0"), ("hertz", last), ("nonlocal", "0"), ("nonlocal", last)}
+    for name in FIGURES:
+        assert (out / name).stat().st_size > 5000
+
+
+def test_short_run_writes_na(run_dir, tmp_path):
+    short = tmp_path / "short"
+    shutil.copytree(run_dir, short, ignore=shutil.ignore_patterns("figures"))
+    with h5py.File(short / "results.h5", "r+") as h:
+        for k in list(h["steps"].keys()):
+            if int(k) > 1:
+                del h["steps"][k]
+    lines = (short / "summary.csv").read_text().splitlines()
+    (short / "summary.csv").write_text("\n".join(lines[:3]) + "\n")
+    p = _pp(short, "--out", tmp_path / "short_out")
+    assert p.returncode == 0, p.stderr
+    md = (tmp_path / "short_out" / "summary.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| rho_c |"))
+    assert "n/a (too few points)" in row
+    assert "| p_top | K_H | n/a" in md
+    assert (tmp_path / "short_out" / "fig3_coordination.png").exists()
+
+
+@pytest.mark.parametrize("setup,needle", [
+    ("missing", "no such directory"),
+    ("file", "not a directory"),
+    ("empty", "not a gran-petsc result directory"),
+    ("corrupt", "cannot open as HDF5"),
+])
+def test_bad_inputs_one_line_error(tmp_path, setup, needle):
+    d = tmp_path / "d"
+    if setup == "file":
+        d.write_text("x")
+    elif setup == "empty":
+        d.mkdir()
+    elif setup == "corrupt":
+        d.mkdir()
+        (d / "summary.csv").write_text("step,rho\n0,0.6\n")
+        (d / "results.h5").write_text("not hdf5")
+    p = _pp(d)
+    assert p.returncode == 2
+    err = p.stderr.strip()
+    assert needle in err and "Traceback" not in err and len(err.splitlines()) == 1, err
+
+
+def test_bad_option_values(run_dir):
+    p = _pp(run_dir, "--eps-tol", "abc")
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    p = _pp(run_dir, "--rho", "7", "--out", run_dir / "never")
+    assert p.returncode == 2 and "relative density" in p.stderr
