@@ -57,19 +57,25 @@ class SolveResult:
 
 
 class Equilibrium:
-    def __init__(self, system, method=None):
+    def __init__(self, system, method=None, prefix=""):
         self.system = system
+        self.prefix = prefix
         self.method = method or gopt.get_str("gran_method")
         if self.method not in METHODS:
             from gran_petsc.errors import UserError
             raise UserError(f"-gran_method {self.method!r}: expected one of {', '.join(METHODS)}")
         self.kind, defaults = METHODS[self.method]
         for k, v in {**defaults, **COMMON}.items():
-            gopt.set_default(k, v)
+            gopt.set_default(prefix + k, v)
+        self.nl_eq = None
         self.ftol = gopt.get_real("gran_ftol")
         # > 0 (jamming protocol only): a state whose mean contact force is below this counts
         # as unloaded (an unjammed bed), and the solve stops there.
         self.f_unloaded = 0.0
+        self.max_outer = PETSc.Options().getInt("gran_nl_max_outer", 50)
+        # nonlocal: "outer" = fixed point on gamma_NL around frozen x-solves; "full" = the
+        # method on the coupled residual (use with -snes_mf_operator for Newton-Krylov)
+        self.coupling = "full" if prefix else "outer"
         self.max_it = gopt.get_int("gran_max_it")
         self.shift = gopt.get_real("gran_shift")
         self.monitor = gopt.get_bool("gran_monitor")
@@ -137,6 +143,7 @@ class Equilibrium:
             return
         if self.kind == "snes":
             s = PETSc.SNES().create(comm=comm)
+            s.setOptionsPrefix(self.prefix)
             s.setFunction(self._residual, self.system.X.duplicate())
             s.setConvergenceTest(self._snes_test)
             s.setTolerances(max_it=self.max_it + 1)
@@ -145,6 +152,7 @@ class Equilibrium:
             s.setMaxLinearSolveFailures(10**6)
         else:
             s = PETSc.TAO().create(comm=comm)
+            s.setOptionsPrefix(self.prefix)
             s.setObjectiveGradient(self._objgrad, self.system.X.duplicate())
             s.setConvergenceTest(self._tao_test)
             s.setMaximumIterations(self.max_it + 1)
@@ -161,11 +169,61 @@ class Equilibrium:
         if self.method not in NEEDS_HESSIAN or self.kind in ("lm", "fire"):
             return
         if self.kind == "snes":
-            self.solver.setJacobian(self._jacobian, K, K)
+            # with -snes_mf_operator keep PETSc's matrix-free J; K preconditions it
+            mf = PETSc.Options().getBool(self.prefix + "snes_mf_operator", False)
+            self.solver.setJacobian(self._jacobian, None if mf else K, K)
         else:
             self.solver.setHessian(self._jacobian, K, K)
 
     def solve(self) -> SolveResult:
+        nl = self.system.nonlocal_model
+        if nl is None or not nl.active or self.coupling == "full" or self.kind == "fire":
+            return self._solve_once()
+        mode = gopt.get_str("gran_nl_solver")
+        if mode == "outer":
+            return self._solve_coupled(nl)
+        if mode == "method":
+            return self._solve_once()
+        if self.nl_eq is None:   # jfnk: Newton-Krylov on the coupled residual, K as PC
+            for k, v in {"snes_type": "newtonls", "snes_mf_operator": "",
+                         "snes_linesearch_type": "bt", "ksp_type": "gmres",
+                         "pc_type": "bjacobi", "sub_pc_type": "ilu", "ksp_rtol": "1e-4",
+                         "ksp_max_it": "500", "snes_max_funcs": "100000000"}.items():
+                gopt.set_default("gran_nl_x_" + k, v if v else "true")
+            self.nl_eq = Equilibrium(self.system, method="newtonls", prefix="gran_nl_x_")
+            self.nl_eq.ftol, self.nl_eq.f_unloaded = self.ftol, self.f_unloaded
+        return self.nl_eq.solve()
+
+    def _solve_coupled(self, nl) -> SolveResult:
+        """Nonlocal: outer fixed point on gamma_NL (paper Algorithm 1), each x-problem solved
+        with gamma_NL frozen, where the forces derive from a potential; converged when the
+        force balance holds with gamma_NL solved at the final x."""
+        sysm = self.system
+        its = lin = 0
+        res = None
+        for outer in range(self.max_outer):
+            ev = sysm.evaluate()                 # gamma_NL solved here (warm start)
+            if self.monitor:
+                PETSc.Sys.Print(f"  outer {outer:3d}  force residual {ev.residual:.3e}  "
+                                f"sweeps {nl.sweeps_last}")
+            if not ev.finite:
+                return SolveResult(False, "DIVERGED_NONLOCAL_FOLD", its, lin, float("nan"))
+            if ev.residual < self.ftol or (ev.valid and ev.f_mean < self.f_unloaded):
+                reason = res.reason if res else "CONVERGED_FORCE_BALANCE"
+                return SolveResult(True, reason, its, lin, ev.residual)
+            sysm.nl_frozen = True
+            try:
+                res = self._solve_once()
+            finally:
+                sysm.nl_frozen = False
+            its += res.iterations
+            lin += res.linear_iterations
+            if not res.converged:
+                return SolveResult(False, res.reason, its, lin, sysm.evaluate().residual)
+        ev = sysm.evaluate()
+        return SolveResult(False, "DIVERGED_NONLOCAL_OUTER", its, lin, ev.residual)
+
+    def _solve_once(self) -> SolveResult:
         self.set_operators()
         X = self.system.X
         if self.kind in ("lm", "fire"):
@@ -227,8 +285,12 @@ class LevenbergMarquardt:
         X = sysm.X
         g, s, Ks, D, Xt, W = (X.duplicate() for _ in range(6))
         lin = 0
-        self.lam = max(self.lam, self.lam0)
+        if not (self.lam0 <= self.lam < 1e10):
+            self.lam = self.lam0
         nu = 2.0
+        nl = sysm.nonlocal_model
+        merit = PETSc.Options().getString("gran_lm_merit", "auto")
+        coupled = nl is not None and nl.active
         try:
             it = 0
             while True:
@@ -239,14 +301,19 @@ class LevenbergMarquardt:
                     return r == 1, reason, it, lin
                 ev = sysm.evaluate(X)
                 g.setArray(ev.grad.ravel())
-                U = sysm.energy(X)
+                U = sysm.energy(X, frozen=True)
                 K = sysm.assemble(X, eq.shift)
                 K.getDiagonal(D)
                 d = np.abs(D.getArray())
                 dmax = sysm.part.max(float(d.max(initial=0.0)))
                 D.setArray(np.maximum(d, 1e-12 * max(dmax, 1e-300)))
                 lam_on = 0.0
+                # merit: the energy with gamma_NL frozen (Algorithm 1) far from equilibrium;
+                # for the nonlocal model near it, |g|^2 with gamma_NL solved at the trial point
+                residual_merit = merit == "residual"
                 for _try in range(60):
+                    if residual_merit and self.lam > 1e6 and merit == "auto":
+                        residual_merit = False   # |g|^2 stuck: fall back to the energy
                     Dl = D.copy()
                     Dl.scale(self.lam - lam_on)
                     K.setDiagonal(Dl, addv=PETSc.InsertMode.ADD_VALUES)
@@ -268,9 +335,19 @@ class LevenbergMarquardt:
                         pred = g.dot(s) + 0.5 * s.dot(Ks)
                         X.copy(Xt)
                         Xt.axpy(1.0, s)
-                        evt = sysm.evaluate(Xt)
-                        if evt.valid and evt.finite and pred < 0:
-                            dU = sysm.energy(Xt) - U
+                        if residual_merit:
+                            # nonlocal: no potential; least-squares merit |g|^2 with gamma_NL
+                            # solved at the trial point, linear model g + K s
+                            evt = sysm.evaluate(Xt)
+                            Ks.axpy(1.0, g)
+                            pred_r = ev.g_norm ** 2 - Ks.dot(Ks)
+                            ratio = ((ev.g_norm ** 2 - evt.g_norm ** 2) / pred_r
+                                     if evt.valid and evt.finite and pred_r > 0 else -1.0)
+                            accept = ratio > 1e-4
+                        else:
+                            evt = sysm.evaluate(Xt, frozen=True)
+                        if not residual_merit and evt.valid and evt.finite and pred < 0:
+                            dU = sysm.energy(Xt, frozen=True) - U
                             ratio = dU / pred
                             if -pred < 1e-8 * U:
                                 # energy change near the round-off of U: judge the step by

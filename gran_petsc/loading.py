@@ -63,6 +63,7 @@ class Compaction:
         self.every = scene.output["every"]
         self.predictor = gopt.get_str("gran_predictor")
         self.max_rebuilds = 50
+        self.switched_at = None
         self.fallback = None
         if gopt.get_str("gran_fallback") == "fire" and solver.method != "fire":
             from gran_petsc.equilibrium import Equilibrium
@@ -87,7 +88,13 @@ class Compaction:
         res = self._solve_with(self.solver)
         if res.converged or self.fallback is None:
             return res
-        fb = self._solve_with(self.fallback)
+        # FIRE follows the rearrangement with gamma_NL frozen (cheap, a potential problem);
+        # the method then solves the coupled problem from there
+        self.system.nl_frozen = True
+        try:
+            fb = self._solve_with(self.fallback)
+        finally:
+            self.system.nl_frozen = False
         again = self._solve_with(self.solver)
         again.iterations += res.iterations + fb.iterations
         again.linear_iterations += res.linear_iterations
@@ -116,6 +123,8 @@ class Compaction:
             self._place(lam, trial)
             res = self._solve_here()
             its += res.iterations
+            if res.converged and trial >= lam_to:
+                res, its = self._maybe_switch(step, res, its)
             if res.converged:
                 lam = trial
                 if lam >= lam_to:
@@ -128,6 +137,12 @@ class Compaction:
                 self.system.set_walls(self.path.walls(lam))
                 self.system.rebuild()
                 saved.destroy()
+                nl = self.system.nonlocal_model
+                if nl is not None and nl.failed:
+                    raise SolverFailure(
+                        f"load step {step} (rho {self.path.rho(trial):.6g}): {nl.failed}. "
+                        f"The run stops at the last converged step {step - 1} (rho "
+                        f"{self.path.rho(lam):.6g}); all converged steps are kept")
                 raise SolverFailure(
                     f"load step {step} did not converge after {cuts - 1} increment cuts "
                     f"(rho {self.path.rho(trial):.6g}, force residual {res.residual:.3e} > "
@@ -136,6 +151,24 @@ class Compaction:
             inc *= 0.5
             self.log(f"  step {step}: {self.solver.method} {res.reason} (residual "
                      f"{res.residual:.2e}); retrying with increment 1/{2**cuts}")
+
+    def _maybe_switch(self, step, res, its):
+        """contact = auto: switch to nonlocal once it would change contact forces by more
+        than [model] auto_threshold; the step is then re-solved with it."""
+        nl = self.system.nonlocal_model
+        if nl is None or nl.active or self.scene.model["contact"] != "auto":
+            return res, its
+        est = nl.estimate(self.system, self.system.evaluate())
+        if est <= nl.threshold:
+            return res, its
+        self.log(f"  step {step}: auto -> nonlocal: one gamma_NL sweep would change the total "
+                 f"contact force by {100 * est:.2f} % (> {100 * nl.threshold:.2f} %); "
+                 "re-solving this step with the nonlocal model")
+        nl.active = True
+        self.switched_at = step
+        self.system.rebuild()
+        res2 = self._solve_here()
+        return res2, its + res2.iterations
 
     # measurement and output ---------------------------------------------------------------
     def measure(self, step, lam, res, its, seconds):
@@ -146,10 +179,23 @@ class Compaction:
         n_pp, n_pw = observables.contact_counts(sysm, ev)
         row = {"step": step, "rho": self.path.rho(lam), "z_mean": z_mean, "n_pp": n_pp,
                "n_pw": n_pw, "newton_its": its, "residual": res.residual, "seconds": seconds}
+        nl = sysm.nonlocal_model
+        if nl is not None:
+            row["model"] = "nonlocal" if nl.active else "hertz"
+            row["nl_sweeps"] = nl.sweeps_total - self._sweeps0
+            row["gamma_nl_max"] = self._gnl_ratio(ev) if nl.active else 0.0
         if self.path.die is not None:
             row["p_top"], row["p_bottom"], row["p_wall"] = observables.die_pressures(
                 sysm, ev, wf, self.path.die, self.path.height(lam))
         return ev, wf, row
+
+    def _gnl_ratio(self, ev):
+        """max gamma_NL / R over force-carrying contacts (how nonlocal the state is)."""
+        nl, s = self.system.nonlocal_model, ev.state
+        act, actw = s.P > 0, s.Pw > 0
+        m = max(np.abs(nl.gamma_nl[act]).max(initial=0.0),
+                np.abs(nl.gamma_nl_w[actw]).max(initial=0.0))
+        return self.system.part.max(float(m)) / self.system.r_mean
 
     def progress(self, row, cuts):
         def f(key, fmt):
@@ -160,6 +206,7 @@ class Compaction:
                  f"p_wall {f('p_wall', '.4g')} MPa  Z {f('z_mean', '.3f')}  "
                  f"contacts {row['n_pp']}+{row['n_pw']}  its {row['newton_its']}"
                  + (f" ({cuts} cuts)" if cuts else "")
+                 + (f"  sweeps {row['nl_sweeps']}" if row.get("model") == "nonlocal" else "")
                  + f"  res {row['residual']:.1e}  {row['seconds']:.1f} s")
 
     def record(self, step, lam, res, its, cuts, seconds):
@@ -180,6 +227,8 @@ class Compaction:
         rows = []
         for step in range(first_step, self.path.steps + 1):
             t0 = time.perf_counter()
+            nl = self.system.nonlocal_model
+            self._sweeps0 = nl.sweeps_total if nl is not None else 0
             STAGE_SOLVE.push()
             try:
                 lam_from = max(step - 1, 0)

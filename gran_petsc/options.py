@@ -32,6 +32,10 @@ GRAN_OPTIONS = {
     "gran_mat_type": ("aij", "stiffness matrix: aij (block size 3) or baij"),
     "gran_monitor": (None, "print the force-balance residual at every Newton iteration"),
     "gran_nl_max_sweeps": ("200", "max gamma_NL fixed-point sweeps per evaluation"),
+    "gran_nl_solver": ("jfnk", "nonlocal x-solve: jfnk (SNES newtonls, matrix-free Jacobian "
+                       "of the coupled residual, K as preconditioner; options -gran_nl_x_*), "
+                       "outer (fixed point on gamma_NL around frozen x-solves), method "
+                       "(-gran_method on the coupled residual, gamma_NL frozen in its model)"),
     "gran_nl_method": ("anderson", "gamma_NL fixed point: picard or anderson"),
     "gran_nl_anderson_m": ("5", "Anderson history length"),
 }

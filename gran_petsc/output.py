@@ -32,7 +32,7 @@ from gran_petsc import __version__
 from gran_petsc.errors import UserError
 
 SUMMARY_COLUMNS = ["step", "rho", "p_top", "p_bottom", "p_wall", "z_mean", "n_pp", "n_pw",
-                   "newton_its", "residual", "seconds"]
+                   "newton_its", "residual", "seconds", "model", "nl_sweeps", "gamma_nl_max"]
 OUR_FILES = ["scene.toml", "run.json", "summary.csv", "results.h5", "results.xdmf",
              "checkpoint.h5", "steps", "figures", "log.txt"]
 

@@ -208,8 +208,10 @@ SCHEMA: dict[str, list[tuple[str, object, object, str]]] = {
          "nonlocal correction matters, then nonlocal)."),
         ("nonlocal_tol", positive, 1e-10, "TOL2: max change of gamma_NL per sweep, relative to "
          "the mean radius."),
-        ("auto_threshold", positive, 0.01, "auto: switch to nonlocal once max gamma_NL/overlap "
-         "over force-carrying contacts exceeds this."),
+        ("auto_threshold", positive, 0.01, "auto: switch to nonlocal once one gamma_NL sweep "
+         "would change the total contact force by more than this fraction."),
+        ("nonlocal_scale", nonnegative, 1.0, "Multiplies the nonlocal compliance c(theta) "
+         "(1 = the published law; 0 = Hertz through the nonlocal code path)."),
     ],
     "solver": [
         ("method", choice("newtontr", "newtontrdc", "newtonls", "ntr", "nls"), None,

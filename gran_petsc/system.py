@@ -73,6 +73,7 @@ class ParticleSystem:
         self.X = part.create_vec()
         self.X.setArray(bed.x[part.owned_gid].ravel())
         self.nonlocal_model = None   # set by the nonlocal formulation
+        self.nl_frozen = False       # evaluate with gamma_NL held (inner x-problems)
         self.halo = self.contacts = self.K = None
         self._cache = []
 
@@ -110,31 +111,47 @@ class ParticleSystem:
         EV_DETECT.end()
 
     # evaluation -------------------------------------------------------------------------
-    def evaluate(self, X=None) -> Evaluation:
+    def evaluate(self, X=None, frozen=None) -> Evaluation:
+        """Contact state at X.  With the nonlocal model, gamma_NL is solved at X (warm
+        start), or with frozen=True kept at its last solved value (the paper's Algorithm 1
+        freezes it during an x-step)."""
         X = self.X if X is None else X
+        frozen = self.nl_frozen if frozen is None else frozen
         x = self.halo.gather(X)
-        for ev in self._cache:
-            if np.array_equal(ev.x, x):
+        nl = self.nonlocal_model
+        tag = (frozen, nl.version) if nl is not None and nl.active else None
+        for ev, t in self._cache:
+            if t == tag and np.array_equal(ev.x, x):
                 return ev
         EV_CONTACT.begin()
         c = self.contacts
         geom = c.geometry(x, self.walls)
-        if self.nonlocal_model is not None:
-            gnl, gnl_w = self.nonlocal_model.solve(self, x, geom)
+        fold = False
+        if nl is not None and nl.active:
+            from gran_petsc.nonlocal_model import NonlocalFold
+
+            try:
+                gnl, gnl_w = ((nl.gamma_nl, nl.gamma_nl_w) if frozen
+                              else nl.solve(self, x, geom))
+            except NonlocalFold:
+                fold = True
+                gnl, gnl_w = nl.gamma_nl, nl.gamma_nl_w
             state = c.forces(*geom, gnl, gnl_w)
+            if not frozen and not fold:
+                tag = (False, nl.version)
         else:
             state = c.forces(*geom)
         grad = c.gradient(state)
         fsum, cnt = c.force_sums(state)
         g2 = np.einsum("ij,ij->i", grad, grad)
         gmax = float(np.sqrt(g2.max())) if len(grad) else 0.0
-        finite = bool(np.isfinite(gmax) and np.isfinite(fsum))
+        finite = bool(np.isfinite(gmax) and np.isfinite(fsum)) and not fold
         stale = c.nl.max_displacement(x[:self.n_owned]) > 0.5 * self.margin
         sums = self.part.sum_array([fsum, cnt, 0.0 if finite else 1.0, float(stale), g2.sum()])
         gmax = self.part.max(gmax if np.isfinite(gmax) else np.inf)
         ev = Evaluation(x, state, grad, sums[0] / sums[1] if sums[1] else 0.0, sums[1], gmax,
                         float(np.sqrt(sums[4])), sums[2] == 0, sums[3] == 0, self.f_floor)
-        self._cache = ([ev] + self._cache)[:2]
+        self._cache = ([(ev, tag)] + self._cache)[:3]
         EV_CONTACT.end()
         return ev
 
@@ -156,8 +173,8 @@ class ParticleSystem:
         EV_ASSEMBLY.end()
         return m
 
-    def energy(self, X=None) -> float:
-        return self.part.sum(self.contacts.energy(self.evaluate(X).state))
+    def energy(self, X=None, frozen=None) -> float:
+        return self.part.sum(self.contacts.energy(self.evaluate(X, frozen).state))
 
     def wall_forces(self, ev: Evaluation) -> np.ndarray:
         return self.part.sum_array(self.contacts.wall_forces(ev.state, len(self.walls)))

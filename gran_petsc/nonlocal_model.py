@@ -1,0 +1,286 @@
+"""Nonlocal contact formulation (Gonzalez & Cuitino, JMPS 60 (2012) 333): the gamma_NL sweep.
+
+Each contact c = (i, j) gets an effective overlap gamma_c + gamma_NL_c with
+
+    gamma_NL_c = sum_{k at i, k != c} P_k c_i(theta_cik) + sum_{k at j, k != c} P_k c_j(theta_cjk),
+
+theta the angle at the particle between the directions to the two contacts (toward a wall:
+minus its normal), c = 1/n^NL the compliance (laws.nonlocal_compliance).  A wall is rigid:
+its contact gets only the particle-side sum, but its force enters the sums of the particle's
+other contacts.  Since P depends on gamma_NL, this is a fixed point gamma = G(gamma), solved
+by a SNES (prefix gran_nl_) on F(gamma) = gamma - G(gamma): Picard sweeps (the paper's
+Algorithm 2; nrichardson with a basic line search) or Anderson / NGMRES acceleration.
+
+Parallel layout (all MPI in parallel.py / PETSc SF): contact c is owned by the rank owning
+its lower-PETSc endpoint (wall contacts by the particle's owner); the other endpoint's rank
+holds a ghost copy.  Each sweep, a PETSc SF broadcasts gamma_NL from owners to ghost copies
+and reduces the ghost side's half-sum back to the owner.
+
+Vectorized over triplets (pairs of half-edges meeting at an owned particle), rebuilt at each
+position x (the angles change); the sweeps at fixed x only rescale by the forces.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from gran_petsc.laws import nonlocal_compliance
+
+EV_SWEEP = PETSc.Log.Event("GranNonlocal")
+
+
+class NonlocalFold(Exception):
+    """The gamma_NL fixed point has no solution: past the fold of the nonlocal law."""
+
+
+def _options():
+    from gran_petsc import options as gopt
+
+    return gopt
+
+
+class NonlocalModel:
+    def __init__(self, system, model: dict, active=True):
+        gopt = _options()
+        self.tol = model["nonlocal_tol"] * system.r_mean
+        self.scale = model.get("nonlocal_scale", 1.0)
+        self.threshold = model["auto_threshold"]
+        self.active = active
+        self.max_sweeps = gopt.get_int("gran_nl_max_sweeps")
+        method = gopt.get_str("gran_nl_method")
+        if method not in ("picard", "anderson", "ngmres"):
+            from gran_petsc.errors import UserError
+
+            raise UserError(f"-gran_nl_method {method!r}: expected picard, anderson or ngmres")
+        self.method = method
+        self.gamma_nl = np.zeros(0)
+        self.gamma_nl_w = np.zeros(0)
+        self.version = 0
+        self.sweeps_last = 0
+        self.sweeps_total = 0
+        self.evaluations = 0
+        self.failed = None       # message of the last fold / divergence
+        self._keys = None
+        self._snes = None
+        self._sf = None
+
+    # layout (after each neighbor-list rebuild) -------------------------------------------
+    def rebuild(self, system):
+        c, halo, part = system.contacts, system.halo, system.part
+        pa, pb = halo.petsc[c.a], halo.petsc[c.b]
+        n = part.n_total
+        keys = pa * n + pb
+        self.m, self.k = c.m, len(c.wp)
+        self.own_pp = np.flatnonzero(c.owned_a)
+        self.ghost_pp = np.flatnonzero(~c.owned_a)
+        self.n_own = len(self.own_pp) + self.k
+        # local contact index of each owned-vector entry: pp owned, then walls
+        self.own_local = np.concatenate([self.own_pp, self.m + np.arange(self.k)])
+        # SF: leaves = ghost copies, roots = owned entries on the owner rank
+        owner = part.owner_of_petsc(pa[self.ghost_pp])
+        gkeys = keys[self.ghost_pp]
+        req = [gkeys[owner == s] for s in range(part.size)]
+        got = part.comm.alltoall(req)
+        own_keys = keys[self.own_pp]
+        reply = []
+        for q in got:
+            idx = np.searchsorted(own_keys, q)
+            if len(q) and (idx.max() >= len(own_keys) or np.any(own_keys[idx] != q)):
+                raise RuntimeError("nonlocal halo: a ghost contact has no owner copy")
+            reply.append(idx)
+        back = part.comm.alltoall(reply)
+        remote = np.zeros((len(self.ghost_pp), 2), PETSc.IntType)
+        for s in range(part.size):
+            sel = np.flatnonzero(owner == s)
+            remote[sel, 0] = s
+            remote[sel, 1] = back[s]
+        if self._sf is not None:
+            self._sf.destroy()
+        self._sf = PETSc.SF().create(comm=system.comm)
+        self._sf.setGraph(self.n_own, None, remote.ravel())
+        self._sf.setUp()
+        # warm start: carry gamma_NL over by contact key
+        gnl = np.zeros(self.m)
+        if self._keys is not None and len(self._keys[0]):
+            old_keys, old_g = self._keys[0], self.gamma_nl
+            i = np.searchsorted(old_keys, keys)
+            i = np.minimum(i, len(old_keys) - 1)
+            hit = old_keys[i] == keys
+            gnl[hit] = old_g[i[hit]]
+        gw = np.zeros(self.k)
+        if self._keys is not None and len(self._keys[1]):
+            wkeys = halo.petsc[c.wp] * 1024 + c.ww
+            old_w, old_gw = self._keys[1], self.gamma_nl_w
+            order = np.argsort(old_w)
+            i = np.minimum(np.searchsorted(old_w[order], wkeys), len(old_w) - 1)
+            hit = old_w[order][i] == wkeys
+            gw[hit] = old_gw[order][i[hit]]
+        self.gamma_nl, self.gamma_nl_w = gnl, gw
+        self._keys = (keys, halo.petsc[c.wp] * 1024 + c.ww)
+        self.version += 1
+        self._make_snes(system)
+
+    def _make_snes(self, system):
+        if self._snes is not None:
+            self._snes.destroy()
+        gopt = _options()
+        prefix = "gran_nl_"
+        snes_type = {"picard": "nrichardson", "anderson": "anderson", "ngmres": "ngmres"}
+        gopt.set_default(prefix + "snes_type", snes_type[self.method])
+        gopt.set_default(prefix + "snes_linesearch_type", "basic")
+        gopt.set_default(prefix + "snes_anderson_m", gopt.get_int("gran_nl_anderson_m"))
+        s = PETSc.SNES().create(comm=system.comm)
+        s.setOptionsPrefix(prefix)
+        self._g = PETSc.Vec().createMPI((self.n_own, PETSc.DECIDE), comm=system.comm)
+        self._f = self._g.duplicate()
+        s.setFunction(self._residual, self._f)
+        s.setConvergenceTest(self._converged)
+        s.setTolerances(max_it=self.max_sweeps)
+        s.setFromOptions()
+        self._snes = s
+
+    # the map G ------------------------------------------------------------------------------
+    def _triplets(self, system, x, geom):
+        """Half-edges at owned particles and all ordered pairs of them (same particle)."""
+        c = system.contacts
+        n, d, gamma, nw, gw, cw, aw = geom
+        no = system.n_owned
+        oa, ob = np.flatnonzero(c.owned_a), np.flatnonzero(c.owned_b)
+        # reach: contacts that the largest plausible gamma_NL could close
+        near = gamma > -system.margin
+        near_w = gw > -system.margin
+        oa, ob = oa[near[oa]], ob[near[ob]]
+        wsel = np.flatnonzero(near_w)
+        p = np.concatenate([c.a[oa], c.b[ob], c.wp[wsel]])
+        con = np.concatenate([oa, ob, self.m + wsel])          # local contact index
+        u = np.concatenate([-n[oa], n[ob], -nw[wsel]])           # from particle toward contact
+        side_b = np.concatenate([np.zeros(len(oa), bool), np.ones(len(ob), bool),
+                                 np.zeros(len(wsel), bool)])
+        order = np.argsort(p, kind="stable")
+        p, con, u, side_b = p[order], con[order], u[order], side_b[order]
+        deg = np.bincount(p, minlength=no)
+        start = np.cumsum(deg) - deg
+        cnt = deg[p]
+        rep = np.repeat(np.arange(len(p)), cnt)
+        offs = np.arange(len(rep)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        partner = start[p][rep] + offs
+        keep = partner != rep
+        recv, src = rep[keep], partner[keep]
+        cos = np.einsum("ij,ij->i", u[recv], u[src])
+        s = np.sqrt(np.clip(0.5 * (1.0 - cos), 1e-12, 1.0))
+        pp = p[recv]
+        comp = self.scale * nonlocal_compliance(s, c.E[pp], c.nu[pp], c.r[pp])
+        return con, side_b, recv, con[src], comp
+
+    def _half_sums(self, P_all):
+        """A per half-edge = sum over the particle's other contacts of P c."""
+        con, side_b, recv, src_con, comp = self._trip
+        return np.bincount(recv, P_all[src_con] * comp, minlength=len(con))
+
+    def _spread(self, g_own):
+        """gamma_NL of every local contact from the owned entries (ghost copies via SF)."""
+        g_own = np.ascontiguousarray(g_own, dtype=float)
+        g_all = np.empty(self.m + self.k)
+        g_all[self.own_local] = g_own
+        leaf = np.empty(len(self.ghost_pp))
+        self._sf.bcastBegin(MPI.DOUBLE, g_own, leaf, MPI.REPLACE)
+        self._sf.bcastEnd(MPI.DOUBLE, g_own, leaf, MPI.REPLACE)
+        g_all[self.ghost_pp] = leaf
+        return g_all
+
+    def _G(self, g_own):
+        """One sweep: owned gamma_NL -> G(gamma_NL) for owned contacts."""
+        c = self._contacts
+        g_all = self._spread(g_own)
+        gamma_all, nH_all = self._gamma_all, self._nH_all
+        P_all, _ = c.law(nH_all, gamma_all + g_all)
+        A = self._half_sums(P_all)
+        con, side_b = self._trip[0], self._trip[1]
+        # per contact: a-side (or wall) half and b-side half
+        half_a = np.bincount(con[~side_b], A[~side_b], minlength=self.m + self.k)
+        half_b = np.bincount(con[side_b], A[side_b], minlength=self.m + self.k)
+        root = (half_a + half_b)[self.own_local]
+        leafdata = half_b[self.ghost_pp]
+        self._sf.reduceBegin(MPI.DOUBLE, leafdata, root, MPI.SUM)
+        self._sf.reduceEnd(MPI.DOUBLE, leafdata, root, MPI.SUM)
+        return root, g_all
+
+    def _residual(self, _snes, G, F):
+        g = G.getArray(readonly=True)
+        new, _ = self._G(g)
+        F.setArray(g - new)
+
+    def _converged(self, snes, it, _norms):
+        fmax = self._f.norm(PETSc.NormType.INFINITY)
+        gmax = self._g.norm(PETSc.NormType.INFINITY)
+        if not (np.isfinite(fmax) and np.isfinite(gmax)) or gmax > self._blowup:
+            return PETSc.SNES.ConvergedReason.DIVERGED_FNORM_NAN
+        if it > 0 and fmax < self.tol:
+            return PETSc.SNES.ConvergedReason.CONVERGED_FNORM_ABS
+        if it >= self.max_sweeps:
+            return PETSc.SNES.ConvergedReason.DIVERGED_MAX_IT
+        return 0
+
+    def solve(self, system, x, geom):
+        """gamma_NL at positions x (geometry geom), warm-started; returns (pp, wall) arrays."""
+        if not self.active:
+            return np.zeros(self.m), np.zeros(self.k)
+        EV_SWEEP.begin()
+        try:
+            c = system.contacts
+            self._contacts = c
+            self._gamma_all = np.concatenate([geom[2], geom[4]])
+            self._nH_all = np.concatenate([c.nH, c.nHw])
+            self._trip = self._triplets(system, x, geom)
+            self._blowup = system.r_mean   # gamma_NL of a radius: no physical solution
+            g0 = np.concatenate([self.gamma_nl, self.gamma_nl_w])[self.own_local]
+            self._g.setArray(g0)
+            self._snes.solve(None, self._g)
+            reason = self._snes.getConvergedReason()
+            its = self._snes.getIterationNumber()
+            self.sweeps_last = its
+            self.sweeps_total += its
+            self.evaluations += 1
+            g_all = self._spread(self._g.getArray(readonly=True))
+            if reason <= 0:
+                self.failed = (f"the gamma_NL fixed point did not converge ({its} sweeps, "
+                               f"{self.method}): past the fold of the nonlocal contact law, "
+                               "where it has no solution")
+                raise NonlocalFold(self.failed)
+            self.failed = None
+            self.gamma_nl, self.gamma_nl_w = g_all[:self.m].copy(), g_all[self.m:].copy()
+            self.version += 1
+            return self.gamma_nl, self.gamma_nl_w
+        finally:
+            EV_SWEEP.end()
+
+    def estimate(self, system, ev):
+        """auto: relative change of the total contact force one sweep of gamma_NL from 0
+        would make, sum |P(delta + gNL) - P(delta)| / sum P."""
+        c = system.contacts
+        geom = c.geometry(ev.x, system.walls)
+        self._contacts = c
+        self._gamma_all = np.concatenate([geom[2], geom[4]])
+        self._nH_all = np.concatenate([c.nH, c.nHw])
+        self._trip = self._triplets(system, ev.x, geom)
+        own, _ = self._G(np.zeros(self.n_own))
+        g_all = self._spread(own)
+        P0, _ = c.law(self._nH_all, self._gamma_all)
+        P1, _ = c.law(self._nH_all, self._gamma_all + g_all)
+        w = np.concatenate([c.weight, np.ones(self.k)])
+        tot = system.part.sum_array([np.dot(w, np.abs(P1 - P0)), np.dot(w, P0)])
+        return tot[0] / tot[1] if tot[1] > 0 else 0.0
+
+    def destroy(self):
+        for o in (self._snes, self._sf):
+            if o is not None:
+                o.destroy()
+
+
+def attach(system, scene):
+    """Install the nonlocal model on the system (contact = nonlocal or auto)."""
+    auto = scene.model["contact"] == "auto"
+    system.nonlocal_model = NonlocalModel(system, scene.model, active=not auto)
+    return system.nonlocal_model
