@@ -173,3 +173,53 @@ def run(scene_arg, out, resume=False, overwrite=False):
     finally:
         writer.finish(status)
     return rows
+
+
+def make_bed(scene_arg, out, jam=False, overwrite=False):
+    """gran-petsc bed: generate (and optionally jam) the scene's bed and write it alone."""
+    from gran_petsc.bed import write_bed
+    from gran_petsc.packing import bed_summary
+
+    comm = MPI.COMM_WORLD
+    scene = scene_from_arg(scene_arg)
+    if not scene.particles["generator"]:
+        raise UserError("gran-petsc bed: the scene has no [particles] generator")
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise UserError(f"{out} exists; use --overwrite to replace it")
+    if out.suffix.lower() not in (".csv", ".h5", ".hdf5"):
+        raise UserError(f"{out}: the bed file must end in .csv or .h5")
+    gopt.apply_scene(scene.solver)
+    gopt.apply_builtin()
+    bed = load_bed(scene, comm)
+    die = make_die(scene, bed)
+    attrs = {"die_radius": die.radius, "die_bottom": die.bottom, "die_height": die.height0,
+             "seed": scene.particles["seed"], "jammed": 0}
+    if jam:
+        from gran_petsc.equilibrium import Equilibrium
+        from gran_petsc.jamming import jam as run_jam
+        from gran_petsc.system import ParticleSystem
+
+        walls, _, _ = make_walls(scene, die)
+        system = ParticleSystem(comm, bed, scene.materials, walls,
+                                skin=gopt.get_real("gran_skin"),
+                                stiffness=_stiffness_option())
+        res = run_jam(system, Equilibrium(system), die, scene.jamming, bed.solid_volume())
+        x = system.part.allgather_owned(system.x_owned())[system.part.petsc_of_gid]
+        bed = Bed(x=x, r=bed.r, species=bed.species)
+        attrs.update(die_height=res.height, jammed=1, rho=res.rho, p_top=res.p_top)
+    if comm.rank == 0:
+        s = bed_summary(bed.x, bed.r, die.radius, floor_z=die.bottom, center=die.center)
+        write_bed(bed, out, attrs)
+        lines = [f"bed: {out}", f"  particles                {s['count']}",
+                 f"  bed height               {s['bed_height']:.4f} mm",
+                 f"  bulk packing fraction    {s['packing_fraction_bulk']:.4f} "
+                 f"(gap 4R from walls, floor and top)",
+                 f"  contacts per particle    {s['contacts_per_particle']:.3f}"]
+        if jam:
+            lines += [f"  jammed: rho {attrs['rho']:.4f}, punch gap {attrs['die_height']:.10g} mm, "
+                      f"p_top {attrs['p_top']:.3e} MPa",
+                      "  use it with: [particles] file = ... ; [die] bottom = "
+                      f"{die.bottom:.10g}, height = {attrs['die_height']:.16g}"]
+        print("\n".join(lines))
+    return bed

@@ -6,9 +6,10 @@ owned particles; columns are PETSc block indices, so no values go off-process.
 
 Pair block (paper Algorithm 2, physics.md):  K_aa = dP n n - (P/d)(I - n n),  K_ab = -K_aa.
 Wall block:  K = dP n n + P curv (I - n n - a a)  (curv = 1/r_perp inside a cylinder, 0 plane).
-Rattlers (particles without any force-carrying contact) have zero rows; their diagonal gets the
-mean contact stiffness so preconditioners stay defined.  Their gradient is zero, so this does
-not move them: it only "freezes" them for the step.
+Rattlers (particles without any force-carrying contact) have zero rows, and a particle loaded
+along one direction only has zero rows across it; such diagonal entries get the mean contact
+stiffness so factorizations and preconditioners stay defined.  The net force is zero along
+them, so this does not move the particle: it only "freezes" it there for the step.
 """
 
 from __future__ import annotations
@@ -98,12 +99,13 @@ class Stiffness:
         for j in range(9):
             V[:, j] = np.bincount(self.pos, contrib[:, j], minlength=self.n_blocks)
         V = V.reshape(-1, 3, 3)
-        no = c.n_owned
-        active = (np.bincount(c.a[c.owned_a], s.P[c.owned_a] > 0, minlength=no)[:no]
-                  + np.bincount(c.b[c.owned_b], s.P[c.owned_b] > 0, minlength=no)[:no]
-                  + np.bincount(c.wp, s.Pw > 0, minlength=no)[:no])
-        add = shift * rattler_k + np.where(active == 0, rattler_k, 0.0)
-        V[self.diag_pos] += add[:, None, None] * EYE
+        # Rattlers, and directions no contact resists (a particle loaded only along z has
+        # zero x, y rows), get the mean contact stiffness on the diagonal: their net force
+        # is zero there, so this only keeps factorizations and preconditioners defined.
+        diag = np.einsum("kii->ki", V[self.diag_pos])
+        floppy = diag <= 1e-12 * rattler_k
+        diag_add = np.where(floppy, rattler_k, 0.0) + shift * rattler_k
+        V[self.diag_pos] += diag_add[:, :, None] * EYE
         return V
 
     def assemble(self, s, rattler_k=0.0, shift=0.0, mat=None, geometric=None):

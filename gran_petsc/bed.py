@@ -119,12 +119,15 @@ def read_bed(path, n_species: int = 1) -> Bed:
     return read_csv(path, n_species)
 
 
-def write_csv(bed: Bed, path) -> None:
-    """Write atomically (temp file + rename): a bed file is never half-written."""
+def write_csv(bed: Bed, path, attrs: dict | None = None) -> None:
+    """Write atomically (temp file + rename): a bed file is never half-written.
+    attrs become '# key = value' comment lines (ignored when the file is read)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     data = np.column_stack([bed.x, bed.r, bed.species])
     with open(tmp, "w") as fh:
+        for k, v in (attrs or {}).items():
+            fh.write(f"# {k} = {v!r}\n")
         fh.write("x,y,z,r,species\n")
         np.savetxt(fh, data, delimiter=",", fmt=["%.17g"] * 4 + ["%d"])
     tmp.replace(path)
@@ -147,4 +150,4 @@ def write_bed(bed: Bed, path, attrs: dict | None = None) -> None:
     if Path(path).suffix.lower() in (".h5", ".hdf5"):
         write_h5(bed, path, attrs)
     else:
-        write_csv(bed, path)
+        write_csv(bed, path, attrs)

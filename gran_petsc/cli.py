@@ -62,6 +62,12 @@ def make_parser():
     r.add_argument("--overwrite", action="store_true",
                    help="replace a previous result in --out")
     r.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    b = sub.add_parser("bed", help="generate the scene's bed (ballistic deposition) and write it")
+    b.add_argument("scene", help="scene TOML with a [particles] generator")
+    b.add_argument("--out", required=True, help="bed file: .csv (x,y,z,r,species) or .h5")
+    b.add_argument("--jam", action="store_true",
+                   help="also jam it with the punch (as a run's step 0) before writing")
+    b.add_argument("--overwrite", action="store_true", help="replace an existing file")
     v = sub.add_parser("view", help="render the paper's Fig. 8 force-network view (ParaView)")
     v.add_argument("dir", help="result directory")
     v.add_argument("--png", required=True, help="output image")
@@ -114,6 +120,11 @@ def main(argv=None) -> int:
             from gran_petsc import app
 
             app.run(args.scene, args.out, resume=args.resume, overwrite=args.overwrite)
+            return 0
+        if args.command == "bed":
+            from gran_petsc import app
+
+            app.make_bed(args.scene, args.out, jam=args.jam, overwrite=args.overwrite)
             return 0
     except UserError as e:
         return _collective_exit(err_comm, f"gran-petsc: error: {e}", EXIT_USER, args.debug)

@@ -39,7 +39,7 @@ METHODS = {
     "fire": ("fire", {}),
 }
 NEEDS_HESSIAN = {"newtontr", "newtontrdc", "newtonls", "ntr", "nls", "lm"}
-COMMON = {"ksp_rtol": "1e-8", "ksp_max_it": "2000", "tao_ntr_ksp_rtol": "1e-8",
+COMMON = {"ksp_max_it": "2000", "tao_ntr_ksp_rtol": "1e-8",
           "tao_nls_ksp_rtol": "1e-8", "tao_ntr_ksp_max_it": "2000", "tao_nls_ksp_max_it": "2000"}
 
 SNES_DIVERGED = {v: k for k, v in vars(PETSc.SNES.ConvergedReason).items()
@@ -72,7 +72,7 @@ class Equilibrium:
         # > 0 (jamming protocol only): a state whose mean contact force is below this counts
         # as unloaded (an unjammed bed), and the solve stops there.
         self.f_unloaded = 0.0
-        self.max_outer = PETSc.Options().getInt("gran_nl_max_outer", 50)
+        self.max_outer = gopt.get_int("gran_nl_max_outer")
         # nonlocal: "outer" = fixed point on gamma_NL around frozen x-solves; "full" = the
         # method on the coupled residual (use with -snes_mf_operator for Newton-Krylov)
         self.coupling = "full" if prefix else "outer"
@@ -191,7 +191,7 @@ class Equilibrium:
                          "ksp_max_it": "500", "snes_max_funcs": "100000000"}.items():
                 gopt.set_default("gran_nl_x_" + k, v if v else "true")
             self.nl_eq = Equilibrium(self.system, method="newtonls", prefix="gran_nl_x_")
-            self.nl_eq.ftol, self.nl_eq.f_unloaded = self.ftol, self.f_unloaded
+        self.nl_eq.ftol, self.nl_eq.f_unloaded = self.ftol, self.f_unloaded
         return self.nl_eq.solve()
 
     def _solve_coupled(self, nl) -> SolveResult:
@@ -269,13 +269,52 @@ class LevenbergMarquardt:
         self.ksp = PETSc.KSP().create(comm=sysm.comm)
         self.ksp.setFromOptions()
         opts = PETSc.Options()
-        self.lam0 = opts.getReal("gran_lm_lambda0", 1e-3)
-        self.lam_min = opts.getReal("gran_lm_lambda_min", 1e-12)
+        self.lam0 = gopt.get_real("gran_lm_lambda0")
+        self.lam_min = gopt.get_real("gran_lm_lambda_min")
         self.lam = self.lam0
         self._X = None
+        self._debug = gopt.get_bool("gran_lm_debug")
+        # -ksp_rtol given by the user wins over the adaptive tolerance
+        self.adaptive_rtol = not opts.hasName("ksp_rtol")
 
     def getSolution(self):
         return self.eq.system.X
+
+    def _extend(self, Xt, s, U_t, tries=4):
+        """The energy fell faster than the model predicted (sliding along a soft valley,
+        e.g. a rearrangement): keep going along s while the energy keeps falling."""
+        sysm = self.eq.system
+        W = Xt.duplicate()
+        try:
+            for _ in range(tries):
+                Xt.copy(W)
+                W.axpy(1.0, s)
+                if sysm.displacement_since_build() > 0.25 * sysm.margin:
+                    break
+                ev = sysm.evaluate(W, frozen=True)
+                if not (ev.valid and ev.finite):
+                    break
+                U_w = sysm.energy(W, frozen=True)
+                if U_w >= U_t:
+                    break
+                W.copy(Xt)
+                U_t = U_w
+                s.scale(2.0)
+        finally:
+            W.destroy()
+
+    def _clip(self, s, rmax):
+        """Per-particle trust region: no particle moves more than rmax in one step.
+
+        Floppy particles (tiny stiffness) get huge Newton components; clipping them keeps
+        the stiff part of the step instead of shrinking every particle's step with lambda,
+        and keeps every trial point inside the Verlet skin."""
+        a = s.getArray().reshape(-1, 3)
+        n = np.sqrt(np.einsum("ij,ij->i", a, a))
+        big = n > rmax
+        if big.any():
+            a[big] *= (rmax / n[big])[:, None]
+        return self.eq.system.part.any(big.any())
 
     def destroy(self):
         self.ksp.destroy()
@@ -288,9 +327,9 @@ class LevenbergMarquardt:
         if not (self.lam0 <= self.lam < 1e10):
             self.lam = self.lam0
         nu = 2.0
-        nl = sysm.nonlocal_model
-        merit = PETSc.Options().getString("gran_lm_merit", "auto")
-        coupled = nl is not None and nl.active
+        # merit: the energy, with gamma_NL frozen during the step (Algorithm 1), or the sum of
+        # squared net forces with gamma_NL solved at the trial point (-gran_lm_merit residual)
+        residual_merit = gopt.get_str("gran_lm_merit") == "residual"
         try:
             it = 0
             while True:
@@ -308,18 +347,16 @@ class LevenbergMarquardt:
                 dmax = sysm.part.max(float(d.max(initial=0.0)))
                 D.setArray(np.maximum(d, 1e-12 * max(dmax, 1e-300)))
                 lam_on = 0.0
-                # merit: the energy with gamma_NL frozen (Algorithm 1) far from equilibrium;
-                # for the nonlocal model near it, |g|^2 with gamma_NL solved at the trial point
-                residual_merit = merit == "residual"
                 for _try in range(60):
-                    if residual_merit and self.lam > 1e6 and merit == "auto":
-                        residual_merit = False   # |g|^2 stuck: fall back to the energy
                     Dl = D.copy()
                     Dl.scale(self.lam - lam_on)
                     K.setDiagonal(Dl, addv=PETSc.InsertMode.ADD_VALUES)
                     Dl.destroy()
                     lam_on = self.lam
                     self.ksp.setOperators(K)
+                    if self.adaptive_rtol:
+                        # inexact steps far from equilibrium (Eisenstat-Walker-like)
+                        self.ksp.setTolerances(rtol=min(1e-2, max(1e-10, 0.1 * ev.residual)))
                     g.scale(-1.0)
                     self.ksp.solve(g, s)
                     g.scale(-1.0)
@@ -327,7 +364,9 @@ class LevenbergMarquardt:
                     ok_lin = self.ksp.getConvergedReason() > 0 or \
                         self.ksp.getConvergedReason() == PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT
                     accept = False
+                    ratio, pred, clipped = float("nan"), 0.0, False
                     if ok_lin:
+                        clipped = self._clip(s, 0.25 * sysm.margin)
                         K.mult(s, Ks)
                         # K s without the damping term: m(s) = g.s + 1/2 s.K s
                         W.pointwiseMult(s, D)
@@ -349,18 +388,27 @@ class LevenbergMarquardt:
                         if not residual_merit and evt.valid and evt.finite and pred < 0:
                             dU = sysm.energy(Xt, frozen=True) - U
                             ratio = dU / pred
-                            if -pred < 1e-8 * U:
-                                # energy change near the round-off of U: judge the step by
-                                # the norm of the net forces instead
-                                ratio = 0.5 if evt.g_norm < ev.g_norm else 0.0
+                            if -pred < 1e-11 * U:
+                                # energy change near the round-off of U (overlap precision
+                                # ~1e-12): judge the step by the net forces instead
+                                ratio = 0.8 if evt.g_norm < ev.g_norm else 0.0
                             if ratio > 1e-4:
                                 accept = True
+                    if self._debug:
+                        PETSc.Sys.Print(f"      try lam {self.lam:.2e} clipped {ok_lin and clipped} "
+                                        f"pred {pred if ok_lin else 0:.3e} ratio "
+                                        f"{ratio if ok_lin else float('nan'):.3f} accept {accept}")
                     if accept:
+                        if ratio > 1.25 and not clipped and not residual_merit:
+                            self._extend(Xt, s, sysm.energy(Xt, frozen=True))
                         Xt.copy(X)
                         if sysm.displacement_since_build() > 0.25 * sysm.margin:
                             sysm.rebuild()   # keep the Verlet list valid as particles move
-                        self.lam = max(self.lam * max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3),
-                                       self.lam_min)
+                        if clipped and ratio > 0.25:
+                            f = 1.0 / 3.0   # the clip, not lambda, bounded this step
+                        else:
+                            f = max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+                        self.lam = max(self.lam * f, self.lam_min)
                         nu = 2.0
                         break
                     self.lam *= nu

@@ -63,6 +63,8 @@ class Compaction:
         self.every = scene.output["every"]
         self.predictor = gopt.get_str("gran_predictor")
         self.max_rebuilds = 50
+        self._x_prev = system.X.duplicate()
+        self._lam_prev = None
         self.switched_at = None
         self.fallback = None
         if gopt.get_str("gran_fallback") == "fire" and solver.method != "fire":
@@ -103,8 +105,15 @@ class Compaction:
         return again
 
     def _place(self, lam_from, lam_to):
-        """Move walls to lam_to and predict positions (affine with the punch)."""
+        """Move walls to lam_to and predict positions: affine with the punch, secant
+        (extrapolate the last converged increment), or none (previous equilibrium)."""
         sysm = self.system
+        if (self.predictor == "secant" and self._lam_prev is not None
+                and self._lam_prev < lam_from < lam_to):
+            t = (lam_to - lam_from) / (lam_from - self._lam_prev)
+            X = sysm.X
+            X.scale(1.0 + t)
+            X.axpy(-t, self._x_prev)
         if self.predictor == "affine" and self.path.die is not None and lam_to != lam_from:
             zb = self.path.die.bottom
             scale = self.path.height(lam_to) / self.path.height(lam_from)
@@ -126,6 +135,9 @@ class Compaction:
             if res.converged and trial >= lam_to:
                 res, its = self._maybe_switch(step, res, its)
             if res.converged:
+                if trial > lam:
+                    saved.copy(self._x_prev)   # converged state at lam, for the secant
+                    self._lam_prev = lam
                 lam = trial
                 if lam >= lam_to:
                     saved.destroy()
@@ -139,10 +151,11 @@ class Compaction:
                 saved.destroy()
                 nl = self.system.nonlocal_model
                 if nl is not None and nl.failed:
+                    where = (f" (rho {self.path.rho(trial):.6g})" if self.path.die else "")
+                    last = (f" (rho {self.path.rho(lam):.6g})" if self.path.die else "")
                     raise SolverFailure(
-                        f"load step {step} (rho {self.path.rho(trial):.6g}): {nl.failed}. "
-                        f"The run stops at the last converged step {step - 1} (rho "
-                        f"{self.path.rho(lam):.6g}); all converged steps are kept")
+                        f"load step {step}{where}: {nl.failed}. The run stops at the last "
+                        f"converged step {step - 1}{last}; all converged steps are kept")
                 raise SolverFailure(
                     f"load step {step} did not converge after {cuts - 1} increment cuts "
                     f"(rho {self.path.rho(trial):.6g}, force residual {res.residual:.3e} > "

@@ -10,16 +10,18 @@ from petsc4py import PETSc
 
 # Our own options (prefix gran_), with built-in defaults and meaning.
 GRAN_OPTIONS = {
-    "gran_method": ("lm", "equilibrium solver: newtontr, newtontrdc, newtonls (SNES), "
-                    "ntr, nls (TAO, Steihaug CG)"),
-    "gran_ftol": ("1e-6", "converged when max |net force on a particle| < ftol x mean contact "
-                  "force"),
-    "gran_max_it": ("300", "Newton iterations per solve attempt"),
+    "gran_method": ("lm", "equilibrium solver: lm (Levenberg-Marquardt trust region), "
+                    "newtontr, newtontrdc, newtonls (SNES), ntr, nls (TAO, Steihaug CG), lmvm, "
+                    "bncg (TAO, gradient only), fire"),
+    "gran_ftol": ("1e-6", "converged when the largest net force on a particle < ftol x mean "
+                  "contact force"),
+    "gran_max_it": ("1000", "Newton iterations per solve attempt"),
     "gran_max_cuts": ("6", "halvings of a failing load increment before the run stops"),
     "gran_overlap_floor": ("1e-9", "net forces below the Hertz force of this overlap (in mean "
                            "radii) count as zero: a loose bed is force-free"),
     "gran_predictor": ("affine", "start of each load step: affine (scale positions with the "
-                       "punch) or none (previous equilibrium)"),
+                       "punch), secant (extrapolate the last increment) or none (previous "
+                       "equilibrium)"),
     "gran_fallback": ("fire", "when the method fails on a step: fire (FIRE follows the "
                       "rearrangement, then the method polishes) or none"),
     "gran_fallback_ftol": ("1e-3", "force residual FIRE aims for before handing back"),
@@ -31,12 +33,19 @@ GRAN_OPTIONS = {
                        "until the force residual < 1e-2, then exact)"),
     "gran_mat_type": ("aij", "stiffness matrix: aij (block size 3) or baij"),
     "gran_monitor": (None, "print the force-balance residual at every Newton iteration"),
+    "gran_lm_lambda0": ("1e-3", "lm: initial damping lambda"),
+    "gran_lm_lambda_min": ("1e-12", "lm: smallest damping"),
+    "gran_lm_merit": ("energy", "lm: acceptance merit, energy (with gamma_NL frozen) or "
+                      "residual (sum of squared net forces)"),
+    "gran_lm_debug": (None, "lm: print every trial step (lambda, ratio)"),
+    "gran_nl_max_outer": ("50", "nonlocal, -gran_nl_solver outer: max gamma_NL updates"),
     "gran_nl_max_sweeps": ("200", "max gamma_NL fixed-point sweeps per evaluation"),
     "gran_nl_solver": ("jfnk", "nonlocal x-solve: jfnk (SNES newtonls, matrix-free Jacobian "
                        "of the coupled residual, K as preconditioner; options -gran_nl_x_*), "
                        "outer (fixed point on gamma_NL around frozen x-solves), method "
                        "(-gran_method on the coupled residual, gamma_NL frozen in its model)"),
-    "gran_nl_method": ("anderson", "gamma_NL fixed point: picard or anderson"),
+    "gran_nl_method": ("anderson", "gamma_NL fixed point (SNES prefix gran_nl_): picard "
+                       "(nrichardson), anderson or ngmres"),
     "gran_nl_anderson_m": ("5", "Anderson history length"),
 }
 

@@ -1,0 +1,307 @@
+"""Nonlocal contact formulation: closed forms, an independent dense Algorithm 2, Hertz limit,
+lateral contacts loaded through gamma_NL, the fold, and rank-count invariance."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import read_step, read_summary, run_scene
+from mpi4py import MPI
+from scipy.optimize import brentq, fsolve
+
+from gran_petsc import options as gopt
+from gran_petsc.bed import Bed
+from gran_petsc.laws import hertz_constant, nonlocal_compliance
+from gran_petsc.nonlocal_model import NonlocalModel
+from gran_petsc.scene import Material
+from gran_petsc.system import ParticleSystem
+from gran_petsc.walls import Cylinder, Plane
+
+gopt.apply_builtin()
+MODEL = {"nonlocal_tol": 1e-12, "auto_threshold": 0.01, "nonlocal_scale": 1.0}
+
+
+def c_of(theta, E, nu, R):
+    return nonlocal_compliance(math.sin(theta / 2), E, nu, R)
+
+
+def plates(E, nu, R, approach, steps, contact="nonlocal", scale=1.0, tol=1e-11):
+    return f"""
+[material]
+E = {E}
+nu = {nu}
+[particles]
+file = "bed.csv"
+[[walls]]
+type = "plane"
+point = [0.0, 0.0, {-R}]
+normal = [0.0, 0.0, 1.0]
+[[walls]]
+type = "plane"
+point = [0.0, 0.0, {R}]
+normal = [0.0, 0.0, -1.0]
+displacement = [0.0, 0.0, {-approach}]
+[load]
+steps = {steps}
+[model]
+contact = "{contact}"
+nonlocal_scale = {scale}
+nonlocal_tol = 1e-13
+[solver]
+tolerance = {tol}
+"""
+
+
+def test_physics_md_reference_value():
+    """nu = 0.5, R = E = 1, d = 0.4: P = 0.4497 (Hertz) and 0.8151 (nonlocal)."""
+    nH, cpi, d = 4 / 3 / 0.75, c_of(math.pi, 1.0, 0.5, 1.0), 0.4
+    assert nH * d**1.5 == pytest.approx(0.4497, abs=1e-4)
+    P = brentq(lambda P: P - nH * (d + P * cpi) ** 1.5, 0, 0.9)
+    assert P == pytest.approx(0.8151, abs=1e-4)
+
+
+@pytest.mark.parametrize("nu", [0.3, 0.45])
+def test_sphere_between_plates_nonlocal_closed_form(tmp_path, nu):
+    E, R, approach, steps = 1.0, 1.0, 0.8, 4
+    out, _ = run_scene(tmp_path, plates(E, nu, R, approach, steps), [[0, 0, 0]], [R])
+    nH, cpi = 4 / 3 * E / (1 - nu**2) * math.sqrt(R), c_of(math.pi, E, nu, R)
+    for k in range(1, steps + 1):
+        d = approach * k / steps
+        P = brentq(lambda P: P - nH * (d / 2 + P * cpi) ** 1.5, 0, 10 * nH * d**1.5)
+        st = read_step(out, k)
+        assert st["walls/force"][1, 2] == pytest.approx(P, rel=1e-8)
+        import h5py
+        with h5py.File(out / "results.h5") as f:
+            gnl = f[f"steps/{k}/contacts/gamma_nl"][...]
+        assert np.allclose(gnl, P * cpi, rtol=1e-8)
+
+
+def test_hertz_limit(tmp_path):
+    """nonlocal_scale = 0 gives Hertz through the nonlocal code path (gamma_NL = 0 exactly, the
+    forces to the solver tolerance); a tiny scale approaches it."""
+    E, nu, R, approach, steps = 1.0, 0.3, 1.0, 0.4, 2
+    hz, _ = run_scene(tmp_path, plates(E, nu, R, approach, steps, "hertz"), [[0, 0, 0]], [R],
+                      out="hz")
+    zero, _ = run_scene(tmp_path, plates(E, nu, R, approach, steps, scale=0.0), out="zero")
+    tiny, _ = run_scene(tmp_path, plates(E, nu, R, approach, steps, scale=1e-6), out="tiny")
+    for k in range(1, steps + 1):
+        ph = read_step(hz, k)["walls/force"][1, 2]
+        z = read_step(zero, k)
+        assert z["walls/force"][1, 2] == pytest.approx(ph, rel=1e-10)
+        import h5py
+        with h5py.File(zero / "results.h5") as f:
+            assert not f[f"steps/{k}/contacts/gamma_nl"][...].any()
+        assert read_step(tiny, k)["walls/force"][1, 2] == pytest.approx(ph, rel=1e-5)
+
+
+# --- independent dense Algorithm 2 -------------------------------------------------------
+
+def dense_algorithm2(x, r, E, nu, walls, reach, tol=1e-15):
+    """Straightforward loops (paper Algorithm 2): contact list with other-particle index or
+    wall, gamma_NL by Picard sweeps over every contact and every other contact."""
+    n = len(r)
+    cons = []   # (i, j, w): j particle index or -1; w wall index or -1
+    for i in range(n):
+        for j in range(i + 1, n):
+            if r[i] + r[j] - np.linalg.norm(x[i] - x[j]) > -reach:
+                cons.append((i, j, -1))
+        for w, wall in enumerate(walls):
+            if wall.contact(x[i:i + 1], r[i:i + 1])[0][0] > -reach:
+                cons.append((i, -1, w))
+
+    def geom(c):
+        i, j, w = c
+        if j >= 0:
+            d = np.linalg.norm(x[i] - x[j])
+            return (r[i] + r[j] - d,
+                    hertz_constant(E[i], nu[i], r[i], E[j], nu[j], r[j]))
+        g = walls[w].contact(x[i:i + 1], r[i:i + 1])[0][0]
+        return g, hertz_constant(E[i], nu[i], r[i])
+
+    def direction(c, p):
+        """unit vector from particle p toward contact c"""
+        i, j, w = c
+        if j >= 0:
+            other = j if p == i else i
+            v = x[other] - x[p]
+            return v / np.linalg.norm(v)
+        return -walls[w].contact(x[p:p + 1], r[p:p + 1])[1][0]
+
+    gam = [geom(c) for c in cons]
+    gnl = np.zeros(len(cons))
+    for _ in range(10000):
+        P = [nh * max(g + gn, 0.0) ** 1.5 for (g, nh), gn in zip(gam, gnl)]
+        new = np.zeros(len(cons))
+        for a, ca in enumerate(cons):
+            ends = [ca[0]] + ([ca[1]] if ca[1] >= 0 else [])
+            for p in ends:
+                ua = direction(ca, p)
+                for b, cb in enumerate(cons):
+                    if b == a or p not in (cb[0], cb[1]):
+                        continue
+                    cos = float(np.dot(ua, direction(cb, p)))
+                    s = math.sqrt(max(0.5 * (1 - cos), 1e-12))
+                    new[a] += P[b] * nonlocal_compliance(s, E[p], nu[p], r[p])
+        if np.abs(new - gnl).max() < tol:
+            return cons, new
+        gnl = new
+    raise AssertionError("dense Algorithm 2 did not converge")
+
+
+def test_vectorized_sweep_matches_dense_algorithm2():
+    rng = np.random.default_rng(12)
+    n = 8
+    r = rng.uniform(0.9, 1.1, n)
+    x = rng.uniform(-1.7, 1.7, (n, 3))
+    walls = [Plane("floor", np.array([0, 0, -2.3]), np.array([0.0, 0.0, 1.0])),
+             Cylinder("die", np.array([0.0, 0.0, 0.0]), np.array([0, 0, 1.0]), 2.7)]
+    mats = [Material(100.0, 0.3), Material(60.0, 0.42)]
+    species = rng.integers(0, 2, n)
+    s = ParticleSystem(MPI.COMM_WORLD, Bed(x, r, species), mats, walls, skin=0.6)
+    s.nonlocal_model = NonlocalModel(s, MODEL)
+    s.rebuild()
+    ev = s.evaluate()
+    nl = s.nonlocal_model
+    assert ev.finite and (ev.state.P > 0).sum() >= 6 and (ev.state.Pw > 0).sum() >= 2
+    E = np.array([m.E for m in mats])[species]
+    nu = np.array([m.nu for m in mats])[species]
+    cons, ref = dense_algorithm2(x, r, E, nu, walls, reach=s.margin)
+    c = s.contacts
+    gid = s.halo.gid
+    ours = {}
+    for k in range(c.m):
+        ours[(min(gid[c.a[k]], gid[c.b[k]]), max(gid[c.a[k]], gid[c.b[k]]), -1)] = nl.gamma_nl[k]
+    for k in range(len(c.wp)):
+        ours[(gid[c.wp[k]], -1, c.ww[k])] = nl.gamma_nl_w[k]
+    assert abs(ref).max() > 1e-3
+    for con, g in zip(cons, ref):
+        assert ours[con] == pytest.approx(g, abs=1e-10), con
+
+
+def test_lateral_contacts_loaded_by_gamma_nl(tmp_path):
+    """Two spheres side by side between plates and two side walls, all lateral contacts
+    exactly touching: compressing vertically loads them through gamma_NL (c(pi/2) > 0).
+    By symmetry the unknowns are the plate force P, the lateral force Q (equal on the pair
+    and wall contacts for equilibrium in x) and the sideways shift u of each sphere."""
+    E, nu, R, approach = 1.0, 0.3, 1.0, 0.3
+    scene = f"""
+[material]
+E = {E}
+nu = {nu}
+[particles]
+file = "bed.csv"
+[[walls]]
+type = "plane"
+point = [0.0, 0.0, {-R}]
+normal = [0.0, 0.0, 1.0]
+[[walls]]
+type = "plane"
+point = [0.0, 0.0, {R}]
+normal = [0.0, 0.0, -1.0]
+displacement = [0.0, 0.0, {-approach}]
+[[walls]]
+type = "plane"
+point = [{-2 * R}, 0.0, 0.0]
+normal = [1.0, 0.0, 0.0]
+[[walls]]
+type = "plane"
+point = [{2 * R}, 0.0, 0.0]
+normal = [-1.0, 0.0, 0.0]
+[load]
+steps = 2
+[model]
+contact = "nonlocal"
+nonlocal_tol = 1e-13
+[solver]
+tolerance = 1e-10
+"""
+    out, _ = run_scene(tmp_path, scene, [[-R, 0, 0], [R, 0, 0]], [R, R])
+    nw, npp = 4 / 3 * E / (1 - nu**2) * math.sqrt(R), E * math.sqrt(2 * R) / (3 * (1 - nu**2))
+    c90, c180 = c_of(math.pi / 2, E, nu, R), c_of(math.pi, E, nu, R)
+    assert c90 > 0
+
+    def eqs(v, d):
+        P, Q, u = v
+        return [P - nw * max(d / 2 + P * c180 + 2 * Q * c90, 0) ** 1.5,
+                Q - npp * max(-2 * u + 2 * (2 * P * c90 + Q * c180), 0) ** 1.5,
+                Q - nw * max(u + 2 * P * c90 + Q * c180, 0) ** 1.5]
+
+    d = approach
+    P0 = nw * (d / 2) ** 1.5
+    P, Q, u = fsolve(eqs, [P0, 0.1 * P0, 0.0], args=(d,), xtol=1e-14)
+    assert Q > 0.01 * P
+    st = read_step(out, 2)
+    wf = st["walls/force"]
+    assert wf[1, 2] == pytest.approx(2 * P, rel=1e-7)      # two spheres on the top plate
+    assert -wf[2, 0] == pytest.approx(Q, rel=1e-6)          # left wall pushed toward -x
+    assert wf[3, 0] == pytest.approx(Q, rel=1e-6)
+    pp = st["contacts/j"] >= 0
+    assert st["contacts/overlap"][pp][0] == pytest.approx(-2 * u, abs=1e-9)
+    assert st["contacts/force"][pp][0] == pytest.approx(Q, rel=1e-6)
+
+
+def test_fold_stops_cleanly(tmp_path):
+    """nu = 0.49: the nonlocal law has no solution past d = delta/2R ~ 0.83; pushing beyond
+    stops the run at the last converged step with a clear message."""
+    E, nu, R = 1.0, 0.49, 1.0
+    nH, cpi = 4 / 3 * E / (1 - nu**2), c_of(math.pi, E, nu, R)
+    # fold: dP/dd = inf where 1.5 nH (d + P c)^0.5 c = 1 (per plate overlap d)
+    steps, approach = 10, 2 * 0.95
+    out, p = run_scene(tmp_path, plates(E, nu, R, approach, steps, tol=1e-9), [[0, 0, 0]], [R],
+                       check=False)
+    assert p.returncode == 3, p.stdout + p.stderr
+    assert "fold" in p.stderr and "Traceback" not in p.stderr
+    rows = read_summary(out)
+    last = int(rows[-1]["step"])
+    assert 5 <= last < steps
+    for row in rows[1:]:
+        k = int(row["step"])
+        d = approach * k / steps / 2
+        p_max = ((1 / (1.5 * nH * cpi)) ** 2 - d) / cpi   # the map's slope reaches 1 here
+        P = brentq(lambda P: P - nH * (d + P * cpi) ** 1.5, 0, p_max)
+        assert read_step(out, k)["walls/force"][1, 2] == pytest.approx(P, rel=1e-7)
+
+
+BED = Path(__file__).parent / "data" / "bed_jammed_500.csv"
+
+
+@pytest.mark.mpi
+def test_nonlocal_same_on_one_and_two_ranks(tmp_path):
+    scene = f"""
+[material]
+E = 7000.0
+nu = 0.35
+[particles]
+file = "{BED}"
+max_overlap = 0.5
+[die]
+radius = 1.0
+bottom = 0.0
+height = 2.100134408602151
+final_density = 0.6205
+[load]
+steps = 1
+[model]
+contact = "nonlocal"
+[solver]
+tolerance = 1e-7
+"""
+    o1, _ = run_scene(tmp_path, scene, np_=1, out="o1", timeout=600)
+    o2, _ = run_scene(tmp_path, scene, np_=2, out="o2", timeout=600)
+    import h5py
+    for k in (0, 1):
+        with h5py.File(o1 / "results.h5") as f1, h5py.File(o2 / "results.h5") as f2:
+            a, b = f1[f"steps/{k}"], f2[f"steps/{k}"]
+            wa, wb = a["walls/force"][...], b["walls/force"][...]
+            assert np.allclose(wa, wb, rtol=0, atol=1e-6 * np.abs(wa).max())
+
+            def pairs(g):
+                i, j, v = g["contacts/i"][...], g["contacts/j"][...], g["contacts/gamma_nl"][...]
+                lo = np.where(j >= 0, np.minimum(i, j), i)
+                hi = np.where(j >= 0, np.maximum(i, j), j)
+                return dict(zip(zip(lo, hi), v))
+            A, B = pairs(a), pairs(b)
+            scale = max(abs(v) for v in A.values())
+            assert scale > 0
+            assert max(abs(A.get(q, 0) - B.get(q, 0)) for q in set(A) | set(B)) < 1e-4 * scale
