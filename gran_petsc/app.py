@@ -149,6 +149,24 @@ def run(scene_arg, out, resume=False, overwrite=False):
 
         attach(system, scene)
     solver = Equilibrium(system)
+    ckpt = None
+    if resume:
+        from gran_petsc.output import read_checkpoint
+
+        ckpt = read_checkpoint(out)
+        if ckpt is None:
+            PETSc.Sys.Print(f"gran-petsc: --resume: no complete step in {out}; starting over")
+            first = 0
+        else:
+            attrs, x = ckpt
+            first = int(attrs["step"]) + 1
+            system.X.setArray(x[system.part.owned_gid].ravel())
+            if die is not None and np.isfinite(attrs.get("die_height", np.nan)):
+                die = Die(die.radius, die.center, die.bottom, float(attrs["die_height"]))
+                walls, disp, names = make_walls(scene, die)
+                system.set_walls(walls)
+            if system.nonlocal_model is not None and attrs.get("nonlocal_active"):
+                system.nonlocal_model.active = True
     if scene.particles["generator"] and scene.particles["jam"] and first <= 0:
         from gran_petsc.jamming import jam
 
@@ -159,6 +177,20 @@ def run(scene_arg, out, resume=False, overwrite=False):
         system.set_walls(walls)
     path = build_path(scene, bed, walls, disp, die)
     writer = ResultWriter(out, system, scene, names, comm, die=die)
+    if ckpt is not None:
+        from gran_petsc.output import read_initial_positions
+
+        writer.restore(first - 1)
+        x0 = read_initial_positions(out)
+        if x0 is not None:
+            writer.x0 = x0[system.part.owned_gid]
+        if first > path.steps:
+            PETSc.Sys.Print(f"gran-petsc: --resume: {out} is already complete "
+                            f"({path.steps} steps)")
+            writer.finish("complete")
+            return []
+        PETSc.Sys.Print(f"gran-petsc: resuming {out} at step {first} "
+                        f"(steps 0-{first - 1} complete)")
     PETSc.Sys.Print(f"gran-petsc: {bed.n} particles on {comm.size} rank(s), "
                     f"{len(walls)} walls, model {scene.model['contact']}, "
                     f"solver {solver.method}; results in {out}")
@@ -166,10 +198,15 @@ def run(scene_arg, out, resume=False, overwrite=False):
         PETSc.Sys.Print(f"  die radius {die.radius} mm, rho {path.rho0:.4f} -> "
                         f"{path.rho_final:.4f} in {path.steps} steps")
     comp = Compaction(system, solver, path, writer, scene)
+    if ckpt is not None:
+        system.set_walls(path.walls(first - 1))
     status = "failed"
     try:
         rows = comp.run(first_step=max(first, 0))
         status = "complete"
+    except KeyboardInterrupt:
+        status = "interrupted"
+        raise
     finally:
         writer.finish(status)
     return rows

@@ -109,6 +109,12 @@ def main(argv=None) -> int:
     from gran_petsc.errors import SolverFailure, UserError
 
     err_comm = MPI.COMM_WORLD.Dup()
+    import signal
+
+    def _terminate(signum, frame):  # SIGTERM behaves like Ctrl-C: stop, keep complete steps
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         if args.command == "options":
             from gran_petsc.options import reference

@@ -248,6 +248,12 @@ class Equilibrium:
         ok = ok and (ev.residual < self.ftol or (ev.valid and ev.f_mean < self.f_unloaded))
         return SolveResult(bool(ok), reason, int(its), int(lin), ev.residual)
 
+    def reset(self):
+        """Forget adaptive state (LM damping) so a solve depends only on its start."""
+        for eq in (self, self.nl_eq):
+            if eq is not None and isinstance(eq.solver, LevenbergMarquardt):
+                eq.solver.lam = eq.solver.lam0
+
     def destroy(self):
         if self.solver is not None:
             self.solver.destroy()

@@ -10,6 +10,7 @@ not converge is retried from the last converged state with half the increment, u
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 
@@ -22,6 +23,15 @@ from gran_petsc.errors import SolverFailure
 
 STAGE_SOLVE = PETSc.Log.Stage("GranSolve")
 STAGE_OUTPUT = PETSc.Log.Stage("GranOutput")
+
+
+def _fault_injection():
+    """Testing hook: GRAN_PETSC_FAULT="rank,step" raises on that rank at that step."""
+    spec = os.environ.get("GRAN_PETSC_FAULT")
+    if not spec:
+        return None
+    rank, step = (int(v) for v in spec.split(","))
+    return rank, step
 
 
 @dataclass
@@ -125,6 +135,7 @@ class Compaction:
     def advance(self, step, lam_from, lam_to):
         """Converge at lam_to starting from the converged state at lam_from."""
         lam, inc, cuts, its = lam_from, lam_to - lam_from, 0, 0
+        self.solver.reset()   # each step depends only on its start: --resume is exact
         saved = self.system.X.duplicate()
         while True:
             trial = lam_to if inc == 0 else min(lam + inc, lam_to)
@@ -229,16 +240,20 @@ class Compaction:
         points = np.array([w.point for w in self.system.walls])
         nl = self.system.nonlocal_model
         gnl = (nl.gamma_nl, nl.gamma_nl_w) if nl is not None else (None, None)
-        self.writer.write_step(step, {"rho": row["rho"], "lam": lam}, ev, wf, points,
-                               *gnl, keep=keep)
-        self.writer.append_summary(row)
+        state = {"die_height": self.path.die.height0 if self.path.die else float("nan"),
+                 "nonlocal_active": int(bool(nl is not None and nl.active))}
+        self.writer.write_step(step, {"rho": row["rho"], "lam": lam}, ev, wf, points, row,
+                               *gnl, keep=keep, state=state)
         STAGE_OUTPUT.pop()
         self.progress(row, cuts)
         return row
 
     def run(self, first_step=0):
         rows = []
+        fault = _fault_injection()
         for step in range(first_step, self.path.steps + 1):
+            if fault and fault == (self.system.part.rank, step):
+                raise RuntimeError(f"injected fault (GRAN_PETSC_FAULT) at step {step}")
             t0 = time.perf_counter()
             nl = self.system.nonlocal_model
             self._sweeps0 = nl.sweeps_total if nl is not None else 0

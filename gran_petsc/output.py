@@ -37,6 +37,10 @@ OUR_FILES = ["scene.toml", "run.json", "summary.csv", "results.h5", "results.xdm
              "checkpoint.h5", "steps", "figures", "log.txt"]
 
 
+class OutputError(UserError):
+    """Writing results failed (disk full, permissions): nothing half-written is left."""
+
+
 def _h5():
     import h5py
 
@@ -92,6 +96,8 @@ def _prepare(out: Path, scene, resume, overwrite) -> int:
                             f"(hash {meta.get('scene_hash')} != {scene.hash}); "
                             "use the original scene or a new --out")
         return -1  # decided by the caller from the checkpoint
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a directory")
     if out.exists() and any(out.iterdir()):
         ours = [p for p in out.iterdir() if p.name in OUR_FILES]
         if not overwrite:
@@ -144,10 +150,14 @@ class ResultWriter:
     def append_summary(self, row: dict):
         if self.comm.rank != 0:
             return
-        with open(self.out / "summary.csv", "a", newline="") as fh:
-            csv.writer(fh).writerow([_fmt(row.get(c)) for c in SUMMARY_COLUMNS])
-            fh.flush()
-            os.fsync(fh.fileno())
+        try:
+            with open(self.out / "summary.csv", "a", newline="") as fh:
+                csv.writer(fh).writerow([_fmt(row.get(c)) for c in SUMMARY_COLUMNS])
+                fh.flush()
+                os.fsync(fh.fileno())
+        except OSError as e:
+            raise OutputError(f"cannot write {self.out / 'summary.csv'}: {e.strerror}; "
+                              f"the last complete step is {row['step'] - 1}") from None
 
     # frames -----------------------------------------------------------------------------
     def _open(self, path):
@@ -168,6 +178,40 @@ class ResultWriter:
             blocked = {k: _gather_cat(comm, v) for k, v in blocked.items()}
             segments = {k: _gather_cat(comm, v) for k, v in segments.items()}
         tmp = path.with_name("." + path.name + ".tmp")
+        # step files also get an XDMF side file (line geometry, ~as large as the contacts)
+        self._check_space(path, blocked, segments, small,
+                          factor=2.5 if path.parent.name == "steps" else 1.25)
+        try:
+            self._write_frame_to(tmp, path, attrs, blocked, segments, small)
+        except (OSError, RuntimeError) as e:
+            if comm.rank == 0 and tmp.exists():
+                tmp.unlink()
+            raise OutputError(f"cannot write {path} ({e}); disk full or not writable? The "
+                              "files already written are complete; fix the disk and use "
+                              "--resume") from None
+        comm.Barrier()
+        if comm.rank == 0:
+            os.replace(tmp, path)
+            _fsync_dir(path.parent)
+        comm.Barrier()
+
+    def _check_space(self, path, *groups, factor=1.25):
+        """Refuse to start a file that cannot fit: a clean error instead of a torn write."""
+        local = sum(v.nbytes for g in groups for v in g.values())
+        need = self.comm.allreduce(local) * factor + (64 << 10)
+        msg = None
+        if self.comm.rank == 0:
+            free = shutil.disk_usage(path.parent).free
+            if free < need:
+                msg = (f"disk full: writing {path.name} needs ~{need / 1e6:.1f} MB, "
+                       f"{free / 1e6:.1f} MB free in {path.parent}; the files already written "
+                       "are complete; free space and use --resume")
+        msg = self.comm.bcast(msg, root=0)
+        if msg:
+            raise OutputError(msg)
+
+    def _write_frame_to(self, tmp, path, attrs, blocked, segments, small):
+        comm = self.comm
         f = self._open(tmp)
         lo_b = self.system.part.gid_block()[0] if self.mode == "mpio" else 0
         for name, v in blocked.items():
@@ -193,11 +237,6 @@ class ResultWriter:
                 f.attrs[k] = v
             f.attrs["complete"] = 1
             f.close()
-        comm.Barrier()
-        if comm.rank == 0:
-            os.replace(tmp, path)
-            _fsync_dir(path.parent)
-        comm.Barrier()
 
     def step_data(self, ev, gnl_pp=None, gnl_pw=None):
         """Per-rank arrays of one state: particle rows moved to their gid block, contacts
@@ -248,30 +287,84 @@ class ResultWriter:
         }
         return particles, contacts
 
-    def write_step(self, step: int, attrs: dict, ev, wall_forces, wall_points,
-                   gnl_pp=None, gnl_pw=None, keep=True):
+    def write_step(self, step: int, attrs: dict, ev, wall_forces, wall_points, row: dict,
+                   gnl_pp=None, gnl_pw=None, keep=True, state: dict | None = None):
+        """Write one converged step: step file (if kept), index files, summary row, and
+        last the checkpoint, whose step number defines the last complete step for --resume."""
         particles, contacts = self.step_data(ev, gnl_pp, gnl_pw)
         small = {"walls/force": wall_forces, "walls/point": wall_points}
         attrs = {**attrs, "step": step, "scene_hash": self.scene.hash}
-        self._write_frame(self.out / "checkpoint.h5", attrs,
-                          {"particles/x": particles["particles/x"]},
-                          {k: v for k, v in contacts.items()
-                           if k in ("contacts/i", "contacts/j", "contacts/gamma_nl")}, {})
         if keep:
-            if not self.write_contacts:
-                contacts = {}
+            step_contacts = contacts if self.write_contacts else {}
             name = f"step_{step:06d}.h5"
-            self._write_frame(self.out / "steps" / name, attrs, particles, contacts, small)
+            self._write_frame(self.out / "steps" / name, attrs, particles, step_contacts, small)
             self.written.append(step)
             self._write_master()
             if self.comm.rank == 0:
                 from gran_petsc.xdmf import write_xdmf
 
-                write_xdmf(self.out, self.written)
+                try:
+                    write_xdmf(self.out, self.written)
+                except (OSError, RuntimeError) as e:
+                    raise OutputError(f"cannot write {self.out / 'results.xdmf'} ({e}); disk "
+                                      "full? the step files are complete; use --resume "
+                                      "once fixed") from None
+        self.append_summary(row)
+        self._write_frame(self.out / "checkpoint.h5", {**attrs, **(state or {})},
+                          {"particles/x": particles["particles/x"]},
+                          {k: v for k, v in contacts.items()
+                           if k in ("contacts/i", "contacts/j", "contacts/gamma_nl")}, {})
+
+    # resume ---------------------------------------------------------------------------------
+    def restore(self, last: int):
+        """After a crash: keep steps <= last (the checkpoint's), drop anything later or
+        half-written, and rebuild the index files."""
+        if self.comm.rank == 0:
+            for p in self.out.glob("steps/.*.tmp"):
+                p.unlink()
+            for p in self.out.glob(".*.tmp"):
+                p.unlink()
+            kept = []
+            for p in sorted(self.out.glob("steps/step_*.h5")):
+                if p.name.endswith("_xdmf.h5"):
+                    continue
+                k = int(p.stem.split("_")[1])
+                if k > last:
+                    p.unlink()
+                    side = p.with_name(p.stem + "_xdmf.h5")
+                    if side.exists():
+                        side.unlink()
+                else:
+                    kept.append(k)
+            self.written = kept
+            rows = []
+            with open(self.out / "summary.csv", newline="") as fh:
+                rd = csv.reader(fh)
+                header = next(rd, SUMMARY_COLUMNS)
+                rows = [r for r in rd if r and r[0].isdigit() and int(r[0]) <= last]
+            tmp = self.out / ".summary.csv.tmp"
+            with open(tmp, "w", newline="") as fh:
+                w = csv.writer(fh)
+                w.writerow(header)
+                w.writerows(rows)
+            os.replace(tmp, self.out / "summary.csv")
+            self._write_master()
+            from gran_petsc.xdmf import write_xdmf
+
+            write_xdmf(self.out, self.written)
+        self.written = self.comm.bcast(self.written, root=0)
+
 
     def _write_master(self):
         if self.comm.rank != 0:
             return
+        try:
+            self._write_master_file()
+        except OSError as e:
+            raise OutputError(f"cannot write {self.out / 'results.h5'} ({e}); disk full or not "
+                              "writable? use --resume once fixed") from None
+
+    def _write_master_file(self):
         h5py = _h5()
         path = self.out / "results.h5"
         tmp = self.out / ".results.h5.tmp"
@@ -319,3 +412,29 @@ def _gather_cat(comm, v):
     if comm.rank == 0:
         return np.concatenate(parts) if parts else v
     return v[:0]
+
+
+def read_checkpoint(out: Path):
+    """The last complete state of a run, or None: attrs and positions in bed order."""
+    h5py = _h5()
+    path = Path(out) / "checkpoint.h5"
+    if not path.exists():
+        return None
+    try:
+        with h5py.File(path, "r") as f:
+            if not f.attrs.get("complete"):
+                return None
+            attrs = dict(f.attrs)
+            x = f["particles/x"][...]
+    except OSError as e:
+        raise UserError(f"--resume: {path} is unreadable ({e}); start again without --resume")
+    return attrs, x
+
+
+def read_initial_positions(out: Path):
+    h5py = _h5()
+    p = Path(out) / "steps" / "step_000000.h5"
+    if not p.exists():
+        return None
+    with h5py.File(p, "r") as f:
+        return f["particles/x"][...]

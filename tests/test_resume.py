@@ -1,0 +1,87 @@
+"""Checkpoint/restart: kill -9 at random moments, HDF5 readable after each kill, --resume
+gives the same summary as an uninterrupted run; a different scene is refused."""
+
+import os
+import random
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import h5py
+import pytest
+from conftest import ENV, GRAN, gran, read_summary
+
+BED = Path(__file__).parent / "data" / "bed_jammed_500.csv"
+SCENE = f"""
+[material]
+E = 7000.0
+nu = 0.35
+[particles]
+file = "{BED}"
+max_overlap = 0.5
+[die]
+radius = 1.0
+bottom = 0.0
+height = 2.100134408602151
+final_density = 0.70
+[load]
+steps = 12
+"""
+COLS = ["step", "rho", "p_top", "p_bottom", "p_wall", "z_mean", "n_pp", "n_pw", "newton_its",
+        "residual"]
+
+
+def _check_readable(out):
+    """Every step listed in results.h5 opens and is complete; nothing half-written is visible."""
+    if not (out / "results.h5").exists():
+        return []
+    with h5py.File(out / "results.h5", "r") as f:
+        steps = sorted(int(k) for k in f["steps"])
+        for k in steps:
+            g = f[f"steps/{k}"]
+            assert g.attrs["complete"] == 1
+            assert g["particles/x"].shape == (500, 3)
+    return steps
+
+
+def test_kill_and_resume_gives_the_same_run(tmp_path):
+    (tmp_path / "s.toml").write_text(SCENE)
+    ref = tmp_path / "ref"
+    gran("run", tmp_path / "s.toml", "--out", ref, timeout=600)
+    out = tmp_path / "part"
+    rng = random.Random(4)
+    p = subprocess.Popen([GRAN, "run", tmp_path / "s.toml", "--out", out], env=ENV,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    kills = 0
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        time.sleep(rng.uniform(0.3, 2.0))
+        if p.poll() is not None:
+            break
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        kills += 1
+        _check_readable(out)
+        p = subprocess.Popen([GRAN, "run", tmp_path / "s.toml", "--out", out, "--resume"],
+                             env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    assert p.wait(timeout=600) == 0
+    assert kills >= 2
+    steps = _check_readable(out)
+    assert steps == list(range(13))
+    a, b = read_summary(ref), read_summary(out)
+    assert [[r[c] for c in COLS] for r in a] == [[r[c] for c in COLS] for r in b]
+    assert not list(out.glob("**/.*.tmp"))
+
+
+def test_resume_refuses_a_different_scene(tmp_path):
+    (tmp_path / "s.toml").write_text(SCENE.replace("steps = 12", "steps = 1"))
+    out = tmp_path / "o"
+    gran("run", tmp_path / "s.toml", "--out", out, timeout=300)
+    (tmp_path / "t.toml").write_text(SCENE.replace("steps = 12", "steps = 2"))
+    before = (out / "summary.csv").read_text()
+    p = gran("run", tmp_path / "t.toml", "--out", out, "--resume", check=False)
+    assert p.returncode == 2 and "different scene" in p.stderr
+    assert (out / "summary.csv").read_text() == before
+    p = gran("run", tmp_path / "s.toml", "--out", out, "--resume")
+    assert "already complete" in p.stdout + p.stderr
