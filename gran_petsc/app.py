@@ -14,6 +14,7 @@ from gran_petsc.bed import Bed, read_bed
 from gran_petsc.errors import UserError
 from gran_petsc.scene import load_scene, parse_scene
 from gran_petsc.walls import Die, make_wall
+from gran_petsc.parallel import log
 
 BUILTIN = ("default",)
 
@@ -155,7 +156,7 @@ def run(scene_arg, out, resume=False, overwrite=False):
 
         ckpt = read_checkpoint(out)
         if ckpt is None:
-            PETSc.Sys.Print(f"gran-petsc: --resume: no complete step in {out}; starting over")
+            log(f"gran-petsc: --resume: no complete step in {out}; starting over")
             first = 0
         else:
             attrs, x = ckpt
@@ -170,7 +171,7 @@ def run(scene_arg, out, resume=False, overwrite=False):
     if scene.particles["generator"] and scene.particles["jam"] and first <= 0:
         from gran_petsc.jamming import jam
 
-        PETSc.Sys.Print(f"gran-petsc: jamming the generated bed of {bed.n} particles")
+        log(f"gran-petsc: jamming the generated bed of {bed.n} particles")
         res = jam(system, solver, die, scene.jamming, bed.solid_volume())
         die = Die(die.radius, die.center, die.bottom, res.height)
         walls, disp, names = make_walls(scene, die)
@@ -185,17 +186,17 @@ def run(scene_arg, out, resume=False, overwrite=False):
         if x0 is not None:
             writer.x0 = x0[system.part.owned_gid]
         if first > path.steps:
-            PETSc.Sys.Print(f"gran-petsc: --resume: {out} is already complete "
+            log(f"gran-petsc: --resume: {out} is already complete "
                             f"({path.steps} steps)")
             writer.finish("complete")
             return []
-        PETSc.Sys.Print(f"gran-petsc: resuming {out} at step {first} "
+        log(f"gran-petsc: resuming {out} at step {first} "
                         f"(steps 0-{first - 1} complete)")
-    PETSc.Sys.Print(f"gran-petsc: {bed.n} particles on {comm.size} rank(s), "
+    log(f"gran-petsc: {bed.n} particles on {comm.size} rank(s), "
                     f"{len(walls)} walls, model {scene.model['contact']}, "
                     f"solver {solver.method}; results in {out}")
     if die is not None:
-        PETSc.Sys.Print(f"  die radius {die.radius} mm, rho {path.rho0:.4f} -> "
+        log(f"  die radius {die.radius} mm, rho {path.rho0:.4f} -> "
                         f"{path.rho_final:.4f} in {path.steps} steps")
     comp = Compaction(system, solver, path, writer, scene)
     if ckpt is not None:

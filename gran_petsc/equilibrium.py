@@ -25,6 +25,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from gran_petsc import options as gopt
+from gran_petsc.parallel import log
 
 METHODS = {
     "newtontr": ("snes", {"snes_type": "newtontr", "ksp_type": "cg", "pc_type": "jacobi"}),
@@ -106,7 +107,7 @@ class Equilibrium:
         res = ev.residual
         if self.monitor:
             lam = getattr(self.solver, "lam", None)
-            PETSc.Sys.Print(f"    it {it:3d}  force residual {res:.3e}  "
+            log(f"    it {it:3d}  force residual {res:.3e}  "
                             f"mean force {ev.f_mean:.3e} N  max net force {ev.g_max:.3e} N"
                             + (f"  lambda {lam:.1e}" if lam is not None else ""))
         if not np.isfinite(res):
@@ -204,7 +205,7 @@ class Equilibrium:
         for outer in range(self.max_outer):
             ev = sysm.evaluate()                 # gamma_NL solved here (warm start)
             if self.monitor:
-                PETSc.Sys.Print(f"  outer {outer:3d}  force residual {ev.residual:.3e}  "
+                log(f"  outer {outer:3d}  force residual {ev.residual:.3e}  "
                                 f"sweeps {nl.sweeps_last}")
             if not ev.finite:
                 return SolveResult(False, "DIVERGED_NONLOCAL_FOLD", its, lin, float("nan"))
@@ -401,7 +402,7 @@ class LevenbergMarquardt:
                             if ratio > 1e-4:
                                 accept = True
                     if self._debug:
-                        PETSc.Sys.Print(f"      try lam {self.lam:.2e} clipped {ok_lin and clipped} "
+                        log(f"      try lam {self.lam:.2e} clipped {ok_lin and clipped} "
                                         f"pred {pred if ok_lin else 0:.3e} ratio "
                                         f"{ratio if ok_lin else float('nan'):.3f} accept {accept}")
                     if accept:
@@ -465,12 +466,14 @@ class Fire:
                 return r == 1, reason, it, 0
             f = -sysm.evaluate().grad
             x = sysm.X.getArray()            # owned rows, writable view
-            P = part.sum(float(np.vdot(f, v)))
+            # one reduction for the three dot products, one for the two maxima
+            P, vv, ff = part.sum_array([np.vdot(f, v), np.vdot(v, v), np.vdot(f, f)])
             if P > 0:
                 n_pos += 1
                 if n_pos > self.N_DELAY:
                     dt = min(dt * self.F_INC, dt_max)
                     alpha *= self.F_ALPHA
+                v = (1 - alpha) * v + alpha * (np.sqrt(vv / ff) if ff > 0 else 0.0) * f
             else:
                 n_pos = 0
                 dt = max(dt * self.F_DEC, dt_min)
@@ -478,16 +481,13 @@ class Fire:
                 x -= 0.5 * dt * v.ravel()     # half step back (FIRE 2.0)
                 v[:] = 0.0
             v += dt * f
-            vn = np.sqrt(part.sum(float(np.vdot(v, v))))
-            fn = np.sqrt(part.sum(float(np.vdot(f, f))))
-            if P > 0 and fn > 0:
-                v = (1 - alpha) * v + alpha * (vn / fn) * f
             step = dt * v
-            big = part.max(float(np.abs(step).max(initial=0.0)))
+            moved = sysm.contacts.nl.max_displacement(x.reshape(-1, 3))
+            big, moved = part.max_array([np.abs(step).max(initial=0.0), moved])
             if big > dmax:
                 step *= dmax / big
             x += step.ravel()
             del x
-            if sysm.displacement_since_build() > 0.25 * sysm.margin:
+            if moved + dmax > 0.25 * sysm.margin:
                 sysm.rebuild()
             it += 1

@@ -23,6 +23,7 @@ from petsc4py import PETSc
 
 from gran_petsc import observables
 from gran_petsc.errors import SolverFailure
+from gran_petsc.parallel import log
 
 APPROACH_FTOL = 1e-4
 
@@ -36,7 +37,7 @@ class JamResult:
     seconds: float
 
 
-def jam(system, solver, die, jam_spec, solid_volume, log=PETSc.Sys.Print) -> JamResult:
+def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
     """Jam the bed; ``solver`` (the run's method) polishes the jammed state, FIRE approaches."""
     from gran_petsc.equilibrium import Equilibrium
 

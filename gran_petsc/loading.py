@@ -20,6 +20,7 @@ from petsc4py import PETSc
 from gran_petsc import observables
 from gran_petsc import options as gopt
 from gran_petsc.errors import SolverFailure
+from gran_petsc.parallel import log
 
 STAGE_SOLVE = PETSc.Log.Stage("GranSolve")
 STAGE_OUTPUT = PETSc.Log.Stage("GranOutput")
@@ -64,7 +65,7 @@ class LoadPath:
 
 
 class Compaction:
-    def __init__(self, system, solver, path: LoadPath, writer, scene, log=PETSc.Sys.Print):
+    def __init__(self, system, solver, path: LoadPath, writer, scene, log=log):
         self.system, self.solver, self.path = system, solver, path
         self.writer, self.scene, self.log = writer, scene, log
         self.max_cuts = gopt.get_int("gran_max_cuts")

@@ -18,6 +18,12 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 
+def log(msg: str) -> None:
+    """Print on rank 0, flushed at once (progress lines must show up in redirected logs)."""
+    if MPI.COMM_WORLD.rank == 0:
+        print(msg, flush=True)
+
+
 def rcb(x: np.ndarray, nparts: int) -> np.ndarray:
     """Recursive coordinate bisection of points ``x`` [n,3] into ``nparts`` parts.
 
@@ -80,6 +86,12 @@ class Partition:
         a = np.ascontiguousarray(a, dtype=float)
         out = np.empty_like(a)
         self.comm.Allreduce(a, out, op=MPI.SUM)
+        return out
+
+    def max_array(self, a):
+        a = np.ascontiguousarray(a, dtype=float)
+        out = np.empty_like(a)
+        self.comm.Allreduce(a, out, op=MPI.MAX)
         return out
 
     def any(self, flag: bool) -> bool:
