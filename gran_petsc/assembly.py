@@ -103,7 +103,7 @@ class Stiffness:
         # zero x, y rows), get the mean contact stiffness on the diagonal: their net force
         # is zero there, so this only keeps factorizations and preconditioners defined.
         diag = np.einsum("kii->ki", V[self.diag_pos])
-        floppy = diag <= 1e-12 * rattler_k
+        floppy = np.abs(diag) <= 1e-12 * rattler_k
         diag_add = np.where(floppy, rattler_k, 0.0) + shift * rattler_k
         V[self.diag_pos] += diag_add[:, :, None] * EYE
         return V

@@ -92,7 +92,10 @@ class Equilibrium:
             G.set(1e150)
 
     def _jacobian(self, _solver, X, J, P):
-        self.system.assemble(X, self.shift, mat=P)
+        # as the preconditioner of a matrix-free Jacobian, the positive semi-definite K
+        # (no geometric term) is the robust choice; the Jacobian itself stays exact
+        mf = self.prefix and PETSc.Options().getBool(self.prefix + "snes_mf_operator", False)
+        self.system.assemble(X, self.shift, mat=P, geometric=False if mf else None)
         if J != P:
             J.assemble()
 

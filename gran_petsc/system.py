@@ -162,13 +162,14 @@ class ParticleSystem:
                                    + s.dPw[actw].sum(), ev.n_active])
         return tot[0] / tot[1] if tot[1] else 1.0
 
-    def assemble(self, X, shift=0.0, mat=None):
+    def assemble(self, X, shift=0.0, mat=None, geometric=None):
         """K at X: exact, spd (no geometric term), or auto = spd until the force residual
         drops below 1e-2, then exact (fast global phase, quadratic final phase)."""
         ev = self.evaluate(X)
         EV_ASSEMBLY.begin()
         k = self.mean_stiffness(ev)
-        geometric = {"exact": True, "spd": False}.get(self.stiffness, ev.residual < 1e-2)
+        if geometric is None:
+            geometric = {"exact": True, "spd": False}.get(self.stiffness, ev.residual < 1e-2)
         m = self.K.assemble(ev.state, rattler_k=k, shift=shift, mat=mat, geometric=geometric)
         EV_ASSEMBLY.end()
         return m

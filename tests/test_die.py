@@ -1,5 +1,9 @@
 """A few hundred particles in a small die: punch balance, per-particle force balance, and the
-same result on 1, 2 and 3 ranks (3 oversubscribed on 2 cores)."""
+same result on 1, 2 and 3 ranks (3 oversubscribed on 2 cores).
+
+The bed is a Hertz equilibrium at rho = 0.72 (well past jamming), compressed in small steps
+that need no rearrangement: near jamming, equilibria are not unique and rounding differences
+between rank counts may pick different ones (bench/ compares statistics there instead)."""
 
 from pathlib import Path
 
@@ -7,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import read_summary, run_scene
 
-BED = Path(__file__).parent / "data" / "bed_jammed_500.csv"
+BED = Path(__file__).parent / "data" / "bed_500_rho072.csv"
 SCENE = f"""
 [material]
 E = 7000.0
@@ -18,8 +22,8 @@ max_overlap = 0.5
 [die]
 radius = 1.0
 bottom = 0.0
-height = 2.100134408602151
-final_density = 0.626
+height = 1.8084490740740744
+final_density = 0.726
 [load]
 steps = 3
 [solver]

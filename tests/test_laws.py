@@ -90,9 +90,10 @@ def test_stiffness_matches_finite_differences(mat_type):
         gm = s.evaluate().grad.ravel().copy()
         fd[:, k] = (gp - gm) / (2 * h)
     s.X.setArray(X0)
-    # rattler rows carry the regularization only on the diagonal: compare off them
-    active = np.abs(fd).sum(axis=1) > 0
-    err = np.abs(Kd - fd)[active][:, active].max()
+    # directions no contact resists carry the diagonal regularization only: skip those
+    # diagonal entries (zero in the finite differences)
+    reg = np.diag((np.abs(np.diag(fd)) < 1e-12 * np.abs(fd).max()) & (np.diag(Kd) > 0))
+    err = np.abs(np.where(reg, 0.0, Kd - fd)).max()
     assert err < 1e-6 * np.abs(Kd).max()
 
 

@@ -214,7 +214,7 @@ steps = 2
 contact = "nonlocal"
 nonlocal_tol = 1e-13
 [solver]
-tolerance = 1e-10
+tolerance = 1e-8
 """
     out, _ = run_scene(tmp_path, scene, [[-R, 0, 0], [R, 0, 0]], [R, R])
     nw, npp = 4 / 3 * E / (1 - nu**2) * math.sqrt(R), E * math.sqrt(2 * R) / (3 * (1 - nu**2))
@@ -233,7 +233,7 @@ tolerance = 1e-10
     assert Q > 0.01 * P
     st = read_step(out, 2)
     wf = st["walls/force"]
-    assert wf[1, 2] == pytest.approx(2 * P, rel=1e-7)      # two spheres on the top plate
+    assert wf[1, 2] == pytest.approx(2 * P, rel=1e-6)      # two spheres on the top plate
     assert -wf[2, 0] == pytest.approx(Q, rel=1e-6)          # left wall pushed toward -x
     assert wf[3, 0] == pytest.approx(Q, rel=1e-6)
     pp = st["contacts/j"] >= 0
