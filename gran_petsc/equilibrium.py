@@ -196,6 +196,9 @@ class Equilibrium:
                 gopt.set_default("gran_nl_x_" + k, v if v else "true")
             self.nl_eq = Equilibrium(self.system, method="newtonls", prefix="gran_nl_x_")
         self.nl_eq.ftol, self.nl_eq.f_unloaded = self.ftol, self.f_unloaded
+        # Newton converges in a few iterations or not at all (a rearrangement): hand over
+        # to the FIRE fallback early
+        self.nl_eq.max_it = gopt.get_int("gran_nl_max_it")
         return self.nl_eq.solve()
 
     def _solve_coupled(self, nl) -> SolveResult:

@@ -101,13 +101,23 @@ class Compaction:
         res = self._solve_with(self.solver)
         if res.converged or self.fallback is None:
             return res
-        # FIRE follows the rearrangement with gamma_NL frozen (cheap, a potential problem);
-        # the method then solves the coupled problem from there
-        self.system.nl_frozen = True
+        # FIRE follows the rearrangement on the coupled forces (gamma_NL re-solved, warm, at
+        # every iteration): with gamma_NL frozen it lands where the coupled residual is still
+        # large and the method fails again (-gran_fallback_nonlocal frozen: the cheap variant)
+        nl = self.system.nonlocal_model
+        frozen = gopt.get_str("gran_fallback_nonlocal") == "frozen"
+        coupled = nl is not None and nl.active and not frozen
+        self.system.nl_frozen = not coupled
+        fb_ftol, fb_max_it = self.fallback.ftol, self.fallback.max_it
+        if coupled:
+            # near a rearrangement the coupled Newton step fails even from a residual of
+            # 1e-3 (bench/README.md): FIRE converges all the way, the method only checks
+            self.fallback.ftol, self.fallback.max_it = self.solver.ftol, 3 * fb_max_it
         try:
             fb = self._solve_with(self.fallback)
         finally:
             self.system.nl_frozen = False
+            self.fallback.ftol, self.fallback.max_it = fb_ftol, fb_max_it
         again = self._solve_with(self.solver)
         again.iterations += res.iterations + fb.iterations
         again.linear_iterations += res.linear_iterations
@@ -138,14 +148,22 @@ class Compaction:
         lam, inc, cuts, its = lam_from, lam_to - lam_from, 0, 0
         self.solver.reset()   # each step depends only on its start: --resume is exact
         saved = self.system.X.duplicate()
+        nl = self.system.nonlocal_model
+        nl_saved, retry = None, False
         while True:
             trial = lam_to if inc == 0 else min(lam + inc, lam_to)
             self.system.X.copy(saved)
+            if nl is not None:   # a retry restarts gamma_NL too, not only the positions
+                if retry:
+                    nl.restore(nl_saved)
+                else:
+                    nl_saved = nl.snapshot()
             self._place(lam, trial)
             res = self._solve_here()
             its += res.iterations
             if res.converged and trial >= lam_to:
                 res, its = self._maybe_switch(step, res, its)
+            retry = not res.converged
             if res.converged:
                 if trial > lam:
                     saved.copy(self._x_prev)   # converged state at lam, for the secant

@@ -122,6 +122,18 @@ class NonlocalModel:
         self.version += 1
         self._make_snes(system)
 
+    def snapshot(self):
+        """gamma_NL with its contact keys: a retried load step restarts from it (a warm start
+        left by a failed attempt can lead the fixed point off the physical branch)."""
+        return (self._keys, self.gamma_nl.copy(), self.gamma_nl_w.copy(), self.active)
+
+    def restore(self, snap):
+        """Back to a snapshot; the next rebuild maps it onto the new contact list by key."""
+        self._keys, g, gw, self.active = snap
+        self.gamma_nl, self.gamma_nl_w = g.copy(), gw.copy()
+        self.failed = None
+        self.version += 1
+
     def _make_snes(self, system):
         if self._snes is not None:
             self._snes.destroy()

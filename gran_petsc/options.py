@@ -26,6 +26,10 @@ GRAN_OPTIONS = {
                       "rearrangement, then the method polishes) or none"),
     "gran_fallback_ftol": ("1e-3", "force residual FIRE aims for before handing back"),
     "gran_fallback_max_it": ("20000", "FIRE iterations per fallback"),
+    "gran_fallback_nonlocal": ("coupled", "nonlocal: FIRE fallback on the coupled forces "
+                               "(gamma_NL solved each iteration, FIRE converges to "
+                               "-gran_ftol, 3x -gran_fallback_max_it iterations) or frozen "
+                               "(gamma_NL fixed, to -gran_fallback_ftol)"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
     "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),
     "gran_stiffness": ("auto", "K of the Newton model: exact (paper's K, indefinite under "
@@ -39,6 +43,7 @@ GRAN_OPTIONS = {
                       "residual (sum of squared net forces)"),
     "gran_lm_debug": (None, "lm: print every trial step (lambda, ratio)"),
     "gran_nl_max_outer": ("50", "nonlocal, -gran_nl_solver outer: max gamma_NL updates"),
+    "gran_nl_max_it": ("50", "nonlocal, -gran_nl_solver jfnk: Newton iterations per attempt"),
     "gran_nl_max_sweeps": ("200", "max gamma_NL fixed-point sweeps per evaluation"),
     "gran_nl_solver": ("jfnk", "nonlocal x-solve: jfnk (SNES newtonls, matrix-free Jacobian "
                        "of the coupled residual, K as preconditioner; options -gran_nl_x_*), "
