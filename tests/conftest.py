@@ -17,7 +17,9 @@ VENV_BIN = Path(sys.executable).parent
 GRAN = str(VENV_BIN / "gran-petsc")
 ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
            OMPI_MCA_rmaps_base_oversubscribe="1", OMP_NUM_THREADS="1",
-           OPENBLAS_NUM_THREADS="1")
+           OPENBLAS_NUM_THREADS="1",
+           # 3 ranks on 2 cores (invariance tests): do not busy-poll while waiting
+           OMPI_MCA_mpi_yield_when_idle="1")
 
 
 def gran(*args, np_=1, timeout=300, check=True, cwd=None):

@@ -22,7 +22,9 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 GRAN = str(Path(sys.executable).parent / "gran-petsc")
 ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
-           OMPI_MCA_rmaps_base_oversubscribe="1", OMP_NUM_THREADS="1")
+           OMPI_MCA_rmaps_base_oversubscribe="1", OMP_NUM_THREADS="1",
+           # 3 ranks on 2 cores: do not busy-poll while waiting
+           OMPI_MCA_mpi_yield_when_idle="1")
 
 
 def random_scene(rng: random.Random):
@@ -105,6 +107,19 @@ def one(run_dir: Path, text: str, np_: int, timeout: int):
     return ("failed cleanly" if clean else f"BAD EXIT {p.returncode}"), dt, (lines or [err[-300:]])[-1]
 
 
+def _write(out, rows, counts, planned):
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    tmp = out / "soak.csv.tmp"
+    with open(tmp, "w", newline="") as fh:
+        fh.write(f"# command: {' '.join(sys.argv)}\n# date: {time.strftime('%Y-%m-%d %H:%M')}\n"
+                 f"# runs done: {len(rows)} of {planned}\n")
+        w = csv.DictWriter(fh, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, out / "soak.csv")
+    (out / "counts.json").write_text(json.dumps(dict(counts, runs=len(rows)), indent=1))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=200)
@@ -126,12 +141,7 @@ def main(argv=None):
         counts[status.split()[0]] = counts.get(status.split()[0], 0) + 1
         rows.append(dict(run=k, np=np_, status=status, seconds=round(dt, 1), message=msg, **meta))
         print(f"{k:4d} np={np_} {status:16s} {dt:6.1f}s {meta} {msg[:100]}", flush=True)
-    with open(out / "soak.csv", "w", newline="") as fh:
-        fh.write(f"# command: {' '.join(sys.argv)}\n# date: {time.strftime('%Y-%m-%d %H:%M')}\n")
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    (out / "counts.json").write_text(json.dumps(counts, indent=1))
+        _write(out, rows, counts, a.runs)   # after every run: a cut-short soak still reports
     print(counts)
     bad = sum(v for k, v in counts.items() if k not in ("converged", "failed"))
     return 1 if bad else 0

@@ -305,3 +305,39 @@ tolerance = 1e-7
             scale = max(abs(v) for v in A.values())
             assert scale > 0
             assert max(abs(A.get(q, 0) - B.get(q, 0)) for q in set(A) | set(B)) < 1e-4 * scale
+
+
+def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
+    """When Newton-Krylov fails (here: crippled to one iteration), FIRE on the coupled forces
+    (gamma_NL re-solved every iteration) converges to the same equilibrium; FIRE with gamma_NL
+    frozen does not get there (it hands back where the coupled residual is still large)."""
+    scene = f"""
+[material]
+E = 7000.0
+nu = 0.35
+[particles]
+file = "{BED}"
+max_overlap = 0.5
+[die]
+radius = 1.0
+bottom = 0.0
+height = 2.100134408602151
+final_density = 0.6201
+[load]
+steps = 1
+[model]
+contact = "nonlocal"
+"""
+    ref, _ = run_scene(tmp_path, scene, out="ref", timeout=600)
+    fb, _ = run_scene(tmp_path, scene, out="fb", timeout=600,
+                      extra=("-gran_nl_max_it", "1", "-gran_max_cuts", "0"))
+    r, f = read_summary(ref), read_summary(fb)
+    assert len(f) == 2 and all(float(row["residual"]) < 1e-6 for row in f)
+    assert int(f[1]["newton_its"]) > int(r[1]["newton_its"])   # the fallback did the work
+    for a, b in zip(r, f):
+        for key in ("p_top", "p_bottom", "p_wall"):
+            assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5)
+    _, p = run_scene(tmp_path, scene, out="frozen", timeout=600, check=False,
+                     extra=("-gran_nl_max_it", "1", "-gran_max_cuts", "0",
+                            "-gran_fallback_nonlocal", "frozen"))
+    assert p.returncode != 0 and "did not converge" in p.stderr

@@ -1,0 +1,178 @@
+#!/usr/bin/env python3
+"""Issue 7.3: Hertz vs nonlocal vs auto on the same bed.
+
+    .venv/bin/python bench/auto_model.py --quick     # nu 0.35, rho 0.62 -> 0.80, 18 steps
+    .venv/bin/python bench/auto_model.py             # nu 0.35, 0.45, rho 0.62 -> 0.95, 33 steps
+
+Three CLI runs per nu on the committed jammed 500 bed (die radius 1, E 7000, default solver,
+np 1): [model] contact = hertz, nonlocal, auto (auto_threshold 0.01), the same load steps.
+From summary.csv: per step the relative differences |p_NL - p_H| / p_NL of p_top and p_wall
+and |Z_NL - Z_H| / Z_NL; the rho at which each first reaches 1 % and 5 % (linear interpolation
+between steps; "first" = first crossing, "persistent" = after which it stays above), where
+auto switched to nonlocal, auto's own deviation from the nonlocal run, and the time saved
+by auto (sum of per-step seconds, nonlocal - auto).  A nonlocal run stops at the fold of
+the nonlocal law (exit 3); steps up to there are compared.
+
+Outputs in bench/results/auto_model/: steps.csv (every step of every run), summary.csv
+(thresholds and times), compare_nu<nu>.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import common  # noqa: E402
+
+OUT = common.RESULTS / "auto_model"
+WD = common.WORK / "auto_model"
+
+
+def crossing(rho, d, thr):
+    """(first, persistent) rho where d(rho) reaches thr, linearly interpolated."""
+    rho, d = np.asarray(rho), np.asarray(d)
+    first = pers = float("nan")
+    above = d >= thr
+    if above.any():
+        k = int(np.argmax(above))
+        first = _interp(rho, d, k, thr)
+        # persistent: last index below thr, then the next one
+        below = np.flatnonzero(~above)
+        if len(below) == 0:
+            pers = rho[0]
+        elif below[-1] < len(d) - 1:
+            pers = _interp(rho, d, below[-1] + 1, thr)
+    return first, pers
+
+
+def _interp(rho, d, k, thr):
+    if k == 0:
+        return float(rho[0])
+    r0, r1, d0, d1 = rho[k - 1], rho[k], d[k - 1], d[k]
+    return float(r0 + (thr - d0) * (r1 - r0) / (d1 - d0)) if d1 != d0 else float(r1)
+
+
+def run_model(model, nu, final, steps, args):
+    wd = WD / f"{model}_nu{nu}_to{final}_s{steps}"
+    sc = common.write_scene(wd / "scene.toml", bed_file=common.BED500, die_radius=1.0,
+                            height=common.BED500_HEIGHT, final_density=final, steps=steps,
+                            nu=nu, contact=model, contacts=False,
+                            auto_threshold=args.auto_threshold if model == "auto" else None)
+    res = common.run_cli(sc, wd / "run", np_=1, timeout=args.timeout, log=wd / "run.log")
+    rows = common.read_summary(wd / "run")
+    switched = ""
+    for ln in res["out"].splitlines():
+        if "auto -> nonlocal" in ln:
+            switched = ln.strip().split(":")[0]
+    return res, rows, switched
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--nus", default=None)
+    ap.add_argument("--final", type=float, default=None)
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--auto-threshold", type=float, default=0.01)
+    ap.add_argument("--timeout", type=int, default=1500)
+    args = ap.parse_args()
+    nus = [float(v) for v in (args.nus or ("0.35" if args.quick else "0.35,0.45")).split(",")]
+    final = args.final or (0.80 if args.quick else 0.95)
+    steps = args.steps or int(round((final - 0.62) / 0.01))
+    cmd = " ".join(shlex.quote(a) for a in [common.PY] + sys.argv)
+    OUT.mkdir(parents=True, exist_ok=True)
+    step_rows, summ = [], []
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for nu in nus:
+        runs = {}
+        for model in ("hertz", "nonlocal", "auto"):
+            res, rows, sw = run_model(model, nu, final, steps, args)
+            runs[model] = (res, rows, sw)
+            for r in rows:
+                step_rows.append({"nu": nu, "run": model, **{k: r.get(k) for k in (
+                    "step", "rho", "p_top", "p_wall", "z_mean", "newton_its", "seconds", "model",
+                    "nl_sweeps", "gamma_nl_max", "residual")}})
+            print(f"[auto] nu {nu} {model}: rc {res['rc']} {len(rows)} steps "
+                  f"{sum(r['seconds'] for r in rows):.1f} s {sw}", flush=True)
+        H, NL, A = (runs[m][1] for m in ("hertz", "nonlocal", "auto"))
+        n = min(len(H), len(NL))
+        rho = np.array([H[k]["rho"] for k in range(n)])
+        out = {"nu": nu, "final_density": final, "steps": steps, "d_rho": (final - 0.62) / steps}
+        diffs = {}
+        for key in ("p_top", "p_wall", "z_mean"):
+            d = np.array([abs(NL[k][key] - H[k][key]) / abs(NL[k][key]) for k in range(n)])
+            diffs[key] = d
+            for thr in (0.01, 0.05):
+                f, p = crossing(rho, d, thr)
+                out[f"rho_{key}_{int(thr * 100)}pct_first"] = f
+                out[f"rho_{key}_{int(thr * 100)}pct_persistent"] = p
+            out[f"max_reldiff_{key}"] = float(d.max()) if n else float("nan")
+        for k in range(n):
+            for key in diffs:
+                step_rows.append({"nu": nu, "run": "reldiff nonlocal-hertz", "step": k,
+                                  "rho": rho[k], key: diffs[key][k]})
+        m = min(len(A), len(NL))
+        if m:
+            out["auto_max_reldiff_p_top_vs_nonlocal"] = max(
+                abs(A[k]["p_top"] - NL[k]["p_top"]) / abs(NL[k]["p_top"]) for k in range(m))
+            out["auto_max_reldiff_z_vs_nonlocal"] = max(
+                abs(A[k]["z_mean"] - NL[k]["z_mean"]) / abs(NL[k]["z_mean"]) for k in range(m))
+        sw_rows = [r for r in A if r.get("model") == "nonlocal"]
+        out["auto_switch_rho"] = sw_rows[0]["rho"] if sw_rows else float("nan")
+        out["auto_switch_msg"] = runs["auto"][2]
+        for model in ("hertz", "nonlocal", "auto"):
+            res, rows, _ = runs[model]
+            out[f"{model}_rc"] = res["rc"]
+            out[f"{model}_steps_done"] = len(rows) - 1
+            out[f"{model}_last_rho"] = rows[-1]["rho"] if rows else float("nan")
+            out[f"{model}_seconds"] = sum(r["seconds"] for r in rows)
+            out[f"{model}_seconds_common"] = sum(r["seconds"] for r in rows[:m])
+            out[f"{model}_load1"] = res["load1_after"]
+            out[f"{model}_command"] = res["cmd"]
+        out["time_saved_by_auto_s"] = out["nonlocal_seconds_common"] - out["auto_seconds_common"]
+        out["time_saved_by_auto_frac"] = (out["time_saved_by_auto_s"] / out["nonlocal_seconds_common"]
+                                          if out["nonlocal_seconds_common"] else float("nan"))
+        summ.append(out)
+        fig, axs = plt.subplots(1, 3, figsize=(14, 4))
+        for model, st in (("hertz", "-"), ("nonlocal", "--"), ("auto", ":")):
+            rows = runs[model][1]
+            axs[0].plot([r["rho"] for r in rows], [r["p_top"] for r in rows], st, label=model)
+            axs[1].plot([r["rho"] for r in rows], [r["z_mean"] for r in rows], st, label=model)
+        for key in diffs:
+            axs[2].semilogy(rho, np.maximum(diffs[key], 1e-6), label=key)
+        for thr in (0.01, 0.05):
+            axs[2].axhline(thr, color="k", lw=0.7, ls=":")
+        if out["auto_switch_rho"] == out["auto_switch_rho"]:
+            for a in axs:
+                a.axvline(out["auto_switch_rho"], color="grey", lw=0.7)
+        axs[0].set_ylabel("p_top (MPa)")
+        axs[1].set_ylabel("Z (bulk)")
+        axs[2].set_ylabel("|nonlocal - hertz| / nonlocal")
+        for a in axs:
+            a.set_xlabel("rho")
+            a.legend(fontsize=7)
+            a.grid(True, alpha=0.3)
+        fig.suptitle(f"500 bed, nu {nu}: hertz vs nonlocal vs auto (grey: auto switch)")
+        fig.tight_layout()
+        fig.savefig(OUT / f"compare_nu{nu}.png", dpi=120)
+        plt.close(fig)
+    common.write_csv(OUT / "steps.csv", step_rows, command=cmd)
+    common.write_csv(OUT / "summary.csv", summ, command=cmd,
+                     extra={"note": "relative differences are |nonlocal - hertz| / nonlocal "
+                            "per load step; near jamming the equilibria are not unique, so "
+                            "'first' crossings at low rho can be path noise"})
+    print(f"[auto] wrote {OUT}")
+
+
+if __name__ == "__main__":
+    main()
