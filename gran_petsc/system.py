@@ -120,9 +120,13 @@ class ParticleSystem:
         x = self.halo.gather(X)
         nl = self.nonlocal_model
         tag = (frozen, nl.version) if nl is not None and nl.active else None
-        for ev, t in self._cache:
-            if t == tag and np.array_equal(ev.x, x):
-                return ev
+        hit = next((k for k, (ev, t) in enumerate(self._cache)
+                    if t == tag and np.array_equal(ev.x, x)), -1)
+        # a hit must be the same on every rank (a rank whose particles did not move would
+        # otherwise skip the collectives below while the others enter them)
+        hi, neg_lo = self.part.max_array([hit, -hit])
+        if hi >= 0 and hi == -neg_lo:
+            return self._cache[int(hi)][0]
         EV_CONTACT.begin()
         c = self.contacts
         geom = c.geometry(x, self.walls)

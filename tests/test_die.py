@@ -94,3 +94,33 @@ def test_same_result_on_any_rank_count(runs, np_):
         # (a contact missing on one side counts as force 0)
         diff = max(abs(A.get(q, 0.0) - B.get(q, 0.0)) for q in set(A) | set(B))
         assert diff < 1e-4 * fm
+
+
+JAM_SCENE = """
+[material]
+E = 1000.0
+nu = 0.2
+[particles]
+generator = "ballistic"
+count = 64
+radius = 0.1
+seed = 659924
+[die]
+radius = 0.3462
+final_density = 0.8126
+[load]
+steps = 5
+"""
+
+
+def test_jamming_on_two_ranks_matches_one(tmp_path):
+    """Found by the soak: in the jamming FIRE the particles of one rank stayed put, its cached
+    evaluation was reused while the other rank re-evaluated, and the collectives deadlocked.
+    Cache hits are now agreed on by all ranks."""
+    o1, _ = run_scene(tmp_path, JAM_SCENE, out="o1", timeout=120)
+    o2, _ = run_scene(tmp_path, JAM_SCENE, out="o2", np_=2, timeout=120)
+    a, b = read_summary(o1), read_summary(o2)
+    assert len(a) == len(b) == 6
+    for ra, rb in zip(a, b):
+        assert float(rb["rho"]) == pytest.approx(float(ra["rho"]), rel=1e-9)
+        assert float(rb["p_top"]) == pytest.approx(float(ra["p_top"]), rel=1e-4)
