@@ -178,6 +178,9 @@ def run(scene_arg, out, resume=False, overwrite=False):
         system.set_walls(walls)
     path = build_path(scene, bed, walls, disp, die)
     writer = ResultWriter(out, system, scene, names, comm, die=die)
+    if resume and ckpt is None:
+        # killed before the first checkpoint: drop whatever step 0 left (summary row, files)
+        writer.restore(-1)
     if ckpt is not None:
         from gran_petsc.output import read_initial_positions
 

@@ -85,3 +85,17 @@ def test_resume_refuses_a_different_scene(tmp_path):
     assert (out / "summary.csv").read_text() == before
     p = gran("run", tmp_path / "s.toml", "--out", out, "--resume")
     assert "already complete" in p.stdout + p.stderr
+
+
+def test_kill_before_the_first_checkpoint(tmp_path):
+    """Killed after step 0's summary row but before its checkpoint: --resume starts over and
+    the summary holds step 0 once."""
+    (tmp_path / "s.toml").write_text(SCENE.replace("steps = 12", "steps = 1"))
+    out = tmp_path / "o"
+    gran("run", tmp_path / "s.toml", "--out", out, timeout=300)
+    ref = read_summary(out)
+    (out / "checkpoint.h5").unlink()
+    lines = (out / "summary.csv").read_text().splitlines()
+    (out / "summary.csv").write_text("\n".join(lines[:2]) + "\n")
+    gran("run", tmp_path / "s.toml", "--out", out, "--resume", timeout=300)
+    assert [[r[c] for c in COLS] for r in read_summary(out)] == [[r[c] for c in COLS] for r in ref]
