@@ -120,6 +120,15 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
         solver = final_solver
         res, p = relax(h)
         if not res.converged:
+            # as in a load step (loading.Compaction): FIRE all the way to the tolerance, then
+            # the method checks (the nonlocal Newton-Krylov polish fails from FIRE's 1e-3)
+            saved.copy(system.X)
+            solver = Equilibrium(system, method="fire")
+            solver.ftol, solver.max_it = final_solver.ftol, 60000
+            relax(h)
+            solver = final_solver
+            res, p = relax(h)
+        if not res.converged:
             raise SolverFailure(f"the jammed state (rho {die.density(solid_volume, h):.4f}) did "
                                 f"not converge to the force tolerance: {res.reason}")
     finally:
