@@ -341,3 +341,33 @@ contact = "nonlocal"
                      extra=("-gran_nl_max_it", "1", "-gran_max_cuts", "0",
                             "-gran_fallback_nonlocal", "frozen"))
     assert p.returncode != 0 and "did not converge" in p.stderr
+
+
+def test_generated_nonlocal_bed_jams_and_compacts_on_two_ranks(tmp_path):
+    """A soak case: the Newton-Krylov polish of the jammed state failed (line search) after
+    FIRE's approach; FIRE now converges it to the tolerance first. Every step must balance."""
+    scene = """
+[material]
+E = 70000.0
+nu = 0.3
+[particles]
+generator = "ballistic"
+count = 83
+radius = 0.1
+distribution = "lognormal"
+spread = 0.05517887452270124
+seed = 181411
+[die]
+radius = 0.4692
+final_density = 0.8034
+[load]
+steps = 3
+[model]
+contact = "nonlocal"
+"""
+    out, _ = run_scene(tmp_path, scene, np_=2, timeout=300)
+    rows = read_summary(out)
+    assert len(rows) == 4
+    for r in rows:
+        assert float(r["residual"]) < 1e-6
+        assert float(r["p_top"]) == pytest.approx(float(r["p_bottom"]), rel=1e-5)
