@@ -40,6 +40,22 @@ MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
 
 
 # provenance --------------------------------------------------------------------------------
+def split_petsc_argv(argv):
+    """PETSc options (single dash, with their value) apart from ours (double dash)."""
+    petsc_argv, mine, i = [], [], 0
+    while i < len(argv):
+        a = argv[i]
+        if a.startswith("-") and not a.startswith("--"):
+            petsc_argv.append(a)
+            if i + 1 < len(argv) and not argv[i + 1].startswith("-"):
+                petsc_argv.append(argv[i + 1])
+                i += 1
+        else:
+            mine.append(a)
+        i += 1
+    return petsc_argv, mine
+
+
 def load1() -> float:
     return float(Path("/proc/loadavg").read_text().split()[0])
 

@@ -473,20 +473,7 @@ def driver(args):
 
 
 def main():
-    ours = [a for a in sys.argv[1:]]
-    # split PETSc options (single dash) from ours (double dash)
-    petsc_argv, mine = [], []
-    i = 0
-    while i < len(ours):
-        a = ours[i]
-        if a.startswith("-") and not a.startswith("--"):
-            petsc_argv.append(a)
-            if i + 1 < len(ours) and not ours[i + 1].startswith("-"):
-                petsc_argv.append(ours[i + 1])
-                i += 1
-        else:
-            mine.append(a)
-        i += 1
+    petsc_argv, mine = common.split_petsc_argv(sys.argv[1:])
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--worker", action="store_true")
     ap.add_argument("--quick", action="store_true", help="N = 1000, 5000; np 1, 2; log_view 1000")

@@ -263,18 +263,7 @@ def loadstep_part(args, cmd):
 
 
 def main():
-    argv = sys.argv[1:]
-    petsc_argv, mine, i = [], [], 0
-    while i < len(argv):
-        a = argv[i]
-        if a.startswith("-") and not a.startswith("--"):
-            petsc_argv.append(a)
-            if i + 1 < len(argv) and not argv[i + 1].startswith("-"):
-                petsc_argv.append(argv[i + 1])
-                i += 1
-        else:
-            mine.append(a)
-        i += 1
+    petsc_argv, mine = common.split_petsc_argv(sys.argv[1:])
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--worker", action="store_true")
     ap.add_argument("--quick", action="store_true")
