@@ -22,6 +22,29 @@ ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIR
            OMPI_MCA_mpi_yield_when_idle="1")
 
 
+BED500 = ROOT / "tests" / "data" / "bed_jammed_500.csv"
+
+
+def bed500_scene(final_density, steps, tail=""):
+    """The committed jammed 500-sphere bed in its die (E 7 GPa, nu 0.35); `tail` adds
+    sections such as [model] or [solver]."""
+    return f"""
+[material]
+E = 7000.0
+nu = 0.35
+[particles]
+file = "{BED500}"
+max_overlap = 0.5
+[die]
+radius = 1.0
+bottom = 0.0
+height = 2.100134408602151
+final_density = {final_density}
+[load]
+steps = {steps}
+""" + tail
+
+
 def gran(*args, np_=1, timeout=300, check=True, cwd=None):
     """Run the gran-petsc CLI (under mpirun -n np_ when np_ > 1)."""
     cmd = ([GRAN] if np_ == 1 else ["mpirun", "-n", str(np_), GRAN]) + [str(a) for a in args]

@@ -2,11 +2,10 @@
 lateral contacts loaded through gamma_NL, the fold, and rank-count invariance."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import read_step, read_summary, run_scene
+from conftest import bed500_scene, read_step, read_summary, run_scene
 from mpi4py import MPI
 from scipy.optimize import brentq, fsolve
 
@@ -263,30 +262,15 @@ def test_fold_stops_cleanly(tmp_path):
         assert read_step(out, k)["walls/force"][1, 2] == pytest.approx(P, rel=1e-7)
 
 
-BED = Path(__file__).parent / "data" / "bed_jammed_500.csv"
 
 
 @pytest.mark.mpi
 def test_nonlocal_same_on_one_and_two_ranks(tmp_path):
-    scene = f"""
-[material]
-E = 7000.0
-nu = 0.35
-[particles]
-file = "{BED}"
-max_overlap = 0.5
-[die]
-radius = 1.0
-bottom = 0.0
-height = 2.100134408602151
-final_density = 0.6205
-[load]
-steps = 1
-[model]
+    scene = bed500_scene(0.6205, 1, """[model]
 contact = "nonlocal"
 [solver]
 tolerance = 1e-7
-"""
+""")
     o1, _ = run_scene(tmp_path, scene, np_=1, out="o1", timeout=600)
     o2, _ = run_scene(tmp_path, scene, np_=2, out="o2", timeout=600)
     import h5py
@@ -311,23 +295,9 @@ def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
     """When Newton-Krylov fails (here: crippled to one iteration), FIRE on the coupled forces
     (gamma_NL re-solved every iteration) converges to the same equilibrium; FIRE with gamma_NL
     frozen does not get there (it hands back where the coupled residual is still large)."""
-    scene = f"""
-[material]
-E = 7000.0
-nu = 0.35
-[particles]
-file = "{BED}"
-max_overlap = 0.5
-[die]
-radius = 1.0
-bottom = 0.0
-height = 2.100134408602151
-final_density = 0.6201
-[load]
-steps = 1
-[model]
+    scene = bed500_scene(0.6201, 1, """[model]
 contact = "nonlocal"
-"""
+""")
     ref, _ = run_scene(tmp_path, scene, out="ref", timeout=600)
     fb, _ = run_scene(tmp_path, scene, out="fb", timeout=600,
                       extra=("-gran_nl_max_it", "1", "-gran_max_cuts", "0"))

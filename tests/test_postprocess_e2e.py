@@ -12,23 +12,9 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import ENV, GRAN, ROOT
+from conftest import ENV, GRAN, ROOT, bed500_scene
 
-BED = ROOT / "tests" / "data" / "bed_jammed_500.csv"
-SCENE = f"""[material]
-E = 7000.0
-nu = 0.35
-[particles]
-file = "{BED}"
-max_overlap = 0.5
-[die]
-radius = 1.0
-bottom = 0.0
-height = 2.100134408602151
-final_density = 0.66
-[load]
-steps = 6
-"""
+SCENE = bed500_scene(0.66, 6)
 FIGURES = ["fig3_coordination.png", "fig3_z_distribution.png", "fig3_neighbors.png",
            "fig4_sensitivity.png", "fig5_pressures.png", "fig6_force_pdf.png",
            "fig7_force_params.png", "fig9_radius_pdf.png", "fabric.png", "rattlers.png",

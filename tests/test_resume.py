@@ -6,28 +6,12 @@ import random
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import h5py
 import pytest
-from conftest import ENV, GRAN, gran, read_summary
+from conftest import ENV, GRAN, bed500_scene, gran, read_summary
 
-BED = Path(__file__).parent / "data" / "bed_jammed_500.csv"
-SCENE = f"""
-[material]
-E = 7000.0
-nu = 0.35
-[particles]
-file = "{BED}"
-max_overlap = 0.5
-[die]
-radius = 1.0
-bottom = 0.0
-height = 2.100134408602151
-final_density = 0.70
-[load]
-steps = 12
-"""
+SCENE = bed500_scene(0.70, 12)
 COLS = ["step", "rho", "p_top", "p_bottom", "p_wall", "z_mean", "n_pp", "n_pw", "newton_its",
         "residual"]
 
