@@ -6,10 +6,16 @@ and small deformations lead to a jammed configuration"):
     a relaxed state whose mean contact force is below 1 % of the jamming force scale
     f_jam = p_jam (2R)^2 is unloaded (the bed rearranged without carrying load);
   * the increment grows x1.5 after an easy relaxation and halves after a failed one;
+    relaxation slows down critically near the jamming point (10^4+ FIRE iterations at 1,000
+    spheres), so a relaxation that fails within its budget (-gran_jam_fire_max_it) still decides: p_top < 0.1 p_jam
+    counts as unloaded (relaxing further only lowers it), p_top >= p_jam as jammed (the final
+    polish below then solves it in full); only in between is the increment halved;
   * once a relaxed state carries p_top >= p_jam (default 1e-6 E) the bed is jammed; if the
     pressure overshot 10 p_jam, bisect the punch gap between the last unloaded and the
     jammed state (at most 6 times) to land in [p_jam, 10 p_jam];
-  * the jammed state is then solved to the full force-balance tolerance: it is step 0.
+  * the jammed state is then solved to the full force-balance tolerance: it is step 0; a
+    jammed state taken at the critical point that does not converge is compressed by further
+    increments (at most 6) until one does.
 During the approach the force-balance tolerance is 1e-4 (the intermediate states are not
 results); only the jammed state is held to -gran_ftol.
 """
@@ -22,10 +28,12 @@ from dataclasses import dataclass
 from petsc4py import PETSc
 
 from gran_petsc import observables
+from gran_petsc import options as gopt
 from gran_petsc.errors import SolverFailure
 from gran_petsc.parallel import log
 
 APPROACH_FTOL = 1e-4
+MAX_PUSH = 6            # extra increments when the critical jammed state does not converge
 
 
 @dataclass
@@ -43,25 +51,36 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
 
     t0 = time.perf_counter()
     final_solver = solver
-    solver = Equilibrium(system, method="fire")
-    solver.max_it = 20000
+    fire = Equilibrium(system, method="fire")
+    fire.max_it = gopt.get_int("gran_jam_fire_max_it")
     E = sum(m.E for m in system.materials) / len(system.materials)
     p_jam = jam_spec["pressure"] or 1e-6 * E
     f_jam = p_jam * (2.0 * system.r_mean) ** 2
+    fire.ftol, fire.f_unloaded = max(fire.ftol, APPROACH_FTOL), 0.01 * f_jam
     inc = jam_spec["increment"] * system.r_mean
     inc_max = 0.25 * system.r_mean
     h = die.height0
     saved = system.X.duplicate()
-    ftol, unloaded = solver.ftol, solver.f_unloaded
-    solver.ftol, solver.f_unloaded = max(ftol, APPROACH_FTOL), 0.01 * f_jam
 
-    def relax(height):
+    def relax(height, eq=fire):
         system.set_walls(die.walls(height))
         system.rebuild()
-        res = solver.solve()
+        res = eq.solve()
         ev = system.evaluate()
         p_top = observables.die_pressures(system, ev, system.wall_forces(ev), die, height)[0]
         return res, p_top
+
+    def polish(height):
+        """The jammed state to the full tolerance: the run's method; if it fails, FIRE all the
+        way to the tolerance and the method again (as in a load step, loading.Compaction)."""
+        res, p = relax(height, final_solver)
+        if not res.converged:
+            saved.copy(system.X)
+            full = Equilibrium(system, method="fire")
+            full.ftol, full.max_it = final_solver.ftol, 60000
+            relax(height, full)
+            res, p = relax(height, final_solver)
+        return res, p
 
     def status(k, height, p, res, note):
         log(f"jam {k:4d}  rho {die.density(solid_volume, height):.4f}  p_top {p:.3e} MPa  "
@@ -74,65 +93,93 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
         system.X.copy(saved)
         system.X.copy(x_loose)
         h_loose = h
-        while p < p_jam:
-            k += 1
-            if k > jam_spec["max_steps"]:
-                raise SolverFailure(
-                    f"the bed did not jam within {jam_spec['max_steps']} punch steps "
-                    f"(rho {die.density(solid_volume, h):.4f}, p_top {p:.2e} MPa < "
-                    f"{p_jam:.2e}); raise [jamming] max_steps or increment")
-            saved.copy(system.X)
-            res, p_try = relax(h - inc)
-            if not res.converged:
+        while True:
+            critical = False
+            while p < p_jam:
+                k += 1
+                if k > jam_spec["max_steps"]:
+                    raise SolverFailure(
+                        f"the bed did not jam within {jam_spec['max_steps']} punch steps "
+                        f"(rho {die.density(solid_volume, h):.4f}, p_top {p:.2e} MPa < "
+                        f"{p_jam:.2e}); raise [jamming] max_steps or increment")
                 saved.copy(system.X)
-                status(k, h - inc, p_try, res, f"not relaxed ({res.reason}); increment halved")
-                inc *= 0.5
-                if inc < 1e-6 * system.r_mean:
-                    raise SolverFailure(f"jamming stalled at rho "
-                                        f"{die.density(solid_volume, h):.4f}: {res.reason}")
-                continue
-            h, p = h - inc, p_try
-            system.X.copy(saved)
-            if p < p_jam:
-                h_loose = h
-                system.X.copy(x_loose)
-            status(k, h, p, res, "jammed" if p >= p_jam else "unloaded")
-            if res.iterations < 1000:
-                inc = min(1.5 * inc, inc_max)
-        for _ in range(6):  # bisect back toward the jamming point when we overshot
-            if p <= 10 * p_jam:
-                break
-            k += 1
-            x_loose.copy(system.X)
-            h_mid = 0.5 * (h + h_loose)
-            res_m, p_m = relax(h_mid)
-            if not res_m.converged:
-                break
-            if p_m >= p_jam:
-                h, p = h_mid, p_m
+                res, p_try = relax(h - inc)
+                if not res.converged and p_try < 0.1 * p_jam:
+                    h, p = h - inc, p_try
+                    system.X.copy(saved)
+                    h_loose = h
+                    system.X.copy(x_loose)
+                    status(k, h, p, res, f"unloaded (p_top < 0.1 p_jam; not relaxed: "
+                           f"{res.reason})")
+                    inc = min(1.5 * inc, inc_max)
+                    continue
+                if not res.converged and p_try >= p_jam:
+                    h, p = h - inc, p_try
+                    system.X.copy(saved)
+                    critical = True
+                    status(k, h, p, res, f"jammed? (not relaxed: {res.reason}; solved in "
+                           "full below)")
+                    break
+                if not res.converged:
+                    saved.copy(system.X)
+                    status(k, h - inc, p_try, res, f"not relaxed ({res.reason}); increment "
+                           "halved")
+                    inc *= 0.5
+                    if inc < 1e-6 * system.r_mean:
+                        raise SolverFailure(f"jamming stalled at rho "
+                                            f"{die.density(solid_volume, h):.4f}: {res.reason}")
+                    continue
+                h, p = h - inc, p_try
                 system.X.copy(saved)
-            else:
-                h_loose = h_mid
-                system.X.copy(x_loose)
-            status(k, h_mid, p_m, res_m, "jammed (bisection)" if p_m >= p_jam
-                   else "unloaded (bisection)")
-        saved.copy(system.X)
-        solver = final_solver
-        res, p = relax(h)
-        if not res.converged:
-            # as in a load step (loading.Compaction): FIRE all the way to the tolerance, then
-            # the method checks (the nonlocal Newton-Krylov polish fails from FIRE's 1e-3)
+                if p < p_jam:
+                    h_loose = h
+                    system.X.copy(x_loose)
+                status(k, h, p, res, "jammed" if p >= p_jam else "unloaded")
+                if res.iterations < 1000:
+                    inc = min(1.5 * inc, inc_max)
+            for _ in range(6):  # bisect back toward the jamming point when we overshot
+                if p <= 10 * p_jam or critical:   # bisection cannot relax at the critical point
+                    break
+                k += 1
+                x_loose.copy(system.X)
+                h_mid = 0.5 * (h + h_loose)
+                res_m, p_m = relax(h_mid)
+                if not res_m.converged:
+                    break
+                if p_m >= p_jam:
+                    h, p = h_mid, p_m
+                    system.X.copy(saved)
+                else:
+                    h_loose = h_mid
+                    system.X.copy(x_loose)
+                status(k, h_mid, p_m, res_m, "jammed (bisection)" if p_m >= p_jam
+                       else "unloaded (bisection)")
             saved.copy(system.X)
-            solver = Equilibrium(system, method="fire")
-            solver.ftol, solver.max_it = final_solver.ftol, 60000
-            relax(h)
-            solver = final_solver
-            res, p = relax(h)
-        if not res.converged:
-            raise SolverFailure(f"the jammed state (rho {die.density(solid_volume, h):.4f}) did "
-                                f"not converge to the force tolerance: {res.reason}")
+            res, p = polish(h)
+            for _ in range(MAX_PUSH if critical else 0):
+                if res.converged:
+                    break
+                # at the critical point even the polish may not converge: the next increment
+                # (affine from the unconverged state) is stiffer and does
+                status(k, h, p, res, f"jammed state not converged ({res.reason}); one more "
+                       "increment")
+                k += 1
+                x = system.X.getArray().reshape(-1, 3)
+                x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * ((h - inc) / h)
+                del x
+                h -= inc
+                system.X.copy(saved)
+                res, p = polish(h)
+            if not res.converged:
+                raise SolverFailure(f"the jammed state (rho {die.density(solid_volume, h):.4f}) "
+                                    f"did not converge to the force tolerance: {res.reason}")
+            if p >= p_jam:
+                break
+            # the unrelaxed state only looked jammed: relaxed in full it carries no load
+            status(k, h, p, res, "unloaded (relaxed in full); approach goes on")
+            h_loose = h
+            system.X.copy(x_loose)
     finally:
-        solver.ftol, solver.f_unloaded = ftol, unloaded
         saved.destroy()
         x_loose.destroy()
     out = JamResult(h, die.density(solid_volume, h), p, k, time.perf_counter() - t0)

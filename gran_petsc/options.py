@@ -30,6 +30,8 @@ GRAN_OPTIONS = {
                                "(gamma_NL solved each iteration, FIRE converges to "
                                "-gran_ftol, 3x -gran_fallback_max_it iterations) or frozen "
                                "(gamma_NL fixed, to -gran_fallback_ftol)"),
+    "gran_jam_fire_max_it": ("20000", "jamming: FIRE iterations per relaxation; a relaxation "
+                             "that needs more is decided by its pressure (README, Jamming)"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
     "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),
     "gran_stiffness": ("auto", "K of the Newton model: exact (paper's K, indefinite under "

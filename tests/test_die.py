@@ -124,3 +124,22 @@ def test_jamming_on_two_ranks_matches_one(tmp_path):
     for ra, rb in zip(a, b):
         assert float(rb["rho"]) == pytest.approx(float(ra["rho"]), rel=1e-9)
         assert float(rb["p_top"]) == pytest.approx(float(ra["p_top"]), rel=1e-4)
+
+
+def test_jamming_decides_when_relaxation_is_too_slow(tmp_path):
+    """Near the jamming point FIRE slows down critically (10^4+ iterations at 1,000 spheres).
+    With a FIRE budget far too small to relax, the protocol still jams the bed by the
+    pressure of the unrelaxed states and solves the jammed state in full: step 0 carries load
+    and is in force balance, close to where the generous budget jams it."""
+    o1, _ = run_scene(tmp_path, JAM_SCENE, out="full", timeout=120)
+    o2, _ = run_scene(tmp_path, JAM_SCENE, out="small", timeout=120,
+                      extra=("-gran_jam_fire_max_it", "300"))
+    a, b = read_summary(o1), read_summary(o2)
+    assert len(a) == len(b) == 6
+    p_jam = 1e-6 * 1000.0                       # default [jamming] pressure, 1e-6 E
+    for rows in (a, b):
+        assert float(rows[0]["p_top"]) >= p_jam
+        assert all(float(r["residual"]) < 1e-6 for r in rows)
+    assert abs(float(b[0]["rho"]) - float(a[0]["rho"])) < 0.01
+    # far past jamming the two beds carry the same load (equilibria differ near jamming only)
+    assert float(b[-1]["p_top"]) == pytest.approx(float(a[-1]["p_top"]), rel=0.1)
