@@ -195,10 +195,16 @@ def main():
     ap.add_argument("--models", default=None, help="hertz,nonlocal (default both)")
     ap.add_argument("--np", type=int, default=1)
     ap.add_argument("--timeout", type=int, default=240, help="per run (s)")
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the rows of other models/windows already in points.csv")
     args = ap.parse_args()
     cmd = " ".join(shlex.quote(a) for a in [common.PY] + sys.argv)
     models = (args.models or "hertz,nonlocal").split(",")
-    all_rows = []
+    # rows of the models not run now are kept: the Hertz and nonlocal halves can run apart
+    prev = OUT / "points.csv"
+    all_rows = [r for r in (common.read_csv_rows(prev) if prev.exists() else [])
+                if r.get("model") not in models or r.get("window") not in
+                [w[0] for w in windows(args)]] if args.merge else []
     for win in windows(args):
         for model in models:
             ref_opts = ["-gran_method", "lm", "-gran_ftol", "1e-10"]

@@ -82,6 +82,8 @@ def main():
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--auto-threshold", type=float, default=0.01)
     ap.add_argument("--timeout", type=int, default=1500)
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the rows of other nu already in steps.csv / summary.csv")
     args = ap.parse_args()
     nus = [float(v) for v in (args.nus or ("0.35" if args.quick else "0.35,0.45")).split(",")]
     final = args.final or (0.80 if args.quick else 0.95)
@@ -89,6 +91,11 @@ def main():
     cmd = " ".join(shlex.quote(a) for a in [common.PY] + sys.argv)
     OUT.mkdir(parents=True, exist_ok=True)
     step_rows, summ = [], []
+    if args.merge:   # keep the rows of the other nu already written
+        for name, lst in (("steps.csv", step_rows), ("summary.csv", summ)):
+            if (OUT / name).exists():
+                lst += [r for r in common.read_csv_rows(OUT / name)
+                        if float(r["nu"]) not in nus]
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -128,6 +128,19 @@ def _cuts(text):
     return f"{n} cuts" if n else ""
 
 
+def _typed(r):
+    """A cells.csv row read back: numbers as numbers (as cell() makes them)."""
+    out = dict(r)
+    for k in ("nu", "rho_bin", "rho_start", "d_rho", "its", "step0_its", "seconds", "wall_s",
+              "residual_at_failure"):
+        try:
+            out[k] = float(r[k]) if r.get(k) not in (None, "") else float("nan")
+        except ValueError:
+            pass
+    out["steps_per_compaction"] = int(float(r["steps_per_compaction"]))
+    return out
+
+
 def heatmaps(rows, outdir):
     import matplotlib
     matplotlib.use("Agg")
@@ -135,8 +148,10 @@ def heatmaps(rows, outdir):
     from matplotlib.colors import ListedColormap
 
     cmap = ListedColormap(["#4caf50", "#ffb300", "#e53935", "#7e57c2", "#bdbdbd"])
-    for method in sorted({r["method"] for r in rows}):
-        mr = [r for r in rows if r["method"] == method]
+    for model, method in sorted({(r["model"], r["method"]) for r in rows}):
+        mr = [r for r in rows if r["method"] == method and r["model"] == model]
+        name = method if model == "hertz" or method in ("picard", "anderson") else \
+            f"{model}_{method}"
         nus = sorted({r["nu"] for r in mr})
         rhos = sorted({r["rho_bin"] for r in mr})
         fig, axs = plt.subplots(1, 2, figsize=(2.0 + 1.0 * len(rhos) * 2, 1.6 + 0.55 * len(nus)),
@@ -160,18 +175,18 @@ def heatmaps(rows, outdir):
             ax.set_yticklabels([f"{x:g}" for x in nus], fontsize=7)
             ax.set_xlabel("rho (start of step)")
             ax.set_ylabel("nu")
-            ax.set_title(f"{method}: 1/{ns} of the compaction per step", fontsize=8)
+            ax.set_title(f"{model} {method}: 1/{ns} of the compaction per step", fontsize=8)
         fig.text(0.01, 0.01, "green converged (number = Newton its), amber stalled, red diverged,"
                  " purple error, grey no state; * = default needed cuts", fontsize=6)
         fig.tight_layout(rect=(0, 0.05, 1, 1))
-        fig.savefig(outdir / f"heatmap_{method}.png", dpi=130)
+        fig.savefig(outdir / f"heatmap_{name}.png", dpi=130)
         plt.close(fig)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--methods", default=None, help="Hertz x-methods (+ 'default')")
+    ap.add_argument("--methods", default=None, help="Hertz x-methods (+ 'default'; '' = none)")
     ap.add_argument("--nl-methods", default=None, help="picard,anderson ('' = none)")
     ap.add_argument("--nus", default=None)
     ap.add_argument("--nl-nus", default=None)
@@ -180,9 +195,12 @@ def main():
     ap.add_argument("--steps", default="125,25")
     ap.add_argument("--timeout", type=int, default=120, help="per cell (s)")
     ap.add_argument("--path-timeout", type=int, default=1500)
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the cells of other methods already in cells.csv")
     args = ap.parse_args()
     q = args.quick
-    methods = (args.methods or ("lm,newtontr,default" if q else ",".join(X_METHODS + ["default"])))
+    methods = (args.methods if args.methods is not None else
+               ("lm,newtontr,default" if q else ",".join(X_METHODS + ["default"])))
     nus = [float(v) for v in (args.nus or ("0.35,0.45,0.49" if q else "0.3,0.35,0.4,0.45,0.49"))
            .split(",")]
     rhos = [float(v) for v in (args.rhos or ("0.62,0.70,0.80,0.90" if q else
@@ -198,9 +216,17 @@ def main():
     cmd = " ".join(shlex.quote(a) for a in [common.PY] + sys.argv)
     OUT.mkdir(parents=True, exist_ok=True)
     rows = []
+    if args.merge and (OUT / "cells.csv").exists():
+        # keep the cells of (model, method) pairs not run now
+        run_now = {("hertz", m) for m in methods.split(",") if m} | \
+            {("nonlocal", m) for m in (nl_methods.split(",") if nl_methods else [])}
+        kept = [_typed(r) for r in common.read_csv_rows(OUT / "cells.csv")
+                if (r.get("model"), r.get("method")) not in run_now]
+    else:
+        kept = []
 
     def save():
-        common.write_csv(OUT / "cells.csv", rows, command=cmd,
+        common.write_csv(OUT / "cells.csv", kept + rows, command=cmd,
                          extra={"cell": "one load step from an equilibrium of the 500 bed; "
                                 "-gran_fallback none -gran_max_cuts 0 except method 'default'"})
 
@@ -236,7 +262,7 @@ def main():
                           f"its {r['its']} {r['reason']}", flush=True)
         save()
     save()
-    heatmaps(rows, OUT)
+    heatmaps(kept + rows, OUT)
     print(f"[stab] wrote {OUT}")
 
 
