@@ -1,0 +1,126 @@
+#!/usr/bin/env python3
+"""Issue 7.6: the paper's die-compaction study (Gonzalez & Cuitino 2016), reproducible.
+
+    .venv/bin/python bench/paper_study.py --model hertz --nu 0.35            # 40,000 spheres
+    .venv/bin/python bench/paper_study.py --model nonlocal --nu 0.45
+    .venv/bin/python bench/paper_study.py --n 5000 --budget 5400             # scaled down
+
+The paper's scene: N = 40,000 spheres of R = 0.125 mm, E = 7000 MPa, nu 0.35 or 0.45, a 10 mm
+die (radius 5 mm), ballistic deposition with restructuring, jamming by the punch, then 125
+load steps in equal steps of relative density to rho = 1 (Hertz; the nonlocal run stops
+cleanly at the fold of the nonlocal law, which is "as far as it has solutions").  With --n
+the die radius scales as N^(1/3) (same bed aspect ratio and wall fraction).
+
+The run goes through the CLI (`mpirun -n NP gran-petsc run`), under a wall-clock --budget
+(seconds; the run is stopped there, its converged steps stay); run the same command again
+to go on: it resumes from the last checkpoint.  Afterwards `postprocess` writes the tables
+next to the paper's numbers (physics.md) into the run's report/ folder.  This script writes
+bench/results/paper_study/<tag>/: the scene, the full log, summary.csv, the postprocess
+summary.md and its fit tables, and runs.csv (one row per invocation: wall time, steps done,
+final rho, status), each CSV headed by the command, machine, date and commit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import common  # noqa: E402
+
+OUT = common.RESULTS / "paper_study"
+WD = common.WORK / "paper_study"
+
+
+def scene_toml(n, nu, model, steps, seed, every):
+    rc = common.die_radius_for(n)
+    return (f"# the paper's die compaction (bench/paper_study.py), N = {n}\n"
+            f"[material]\nE = 7000.0\nnu = {nu!r}\n\n"
+            f'[particles]\ngenerator = "ballistic"\ncount = {n}\nradius = {common.R_PAPER!r}\n'
+            f"seed = {seed}\n\n"
+            f"[die]\nradius = {rc!r}\nfinal_density = 1.0\n\n"
+            f"[load]\nsteps = {steps}\n\n"
+            f'[model]\ncontact = "{model}"\n\n'
+            f"[output]\nevery = {every}\n")
+
+
+def main(argv=None):
+    petsc, argv = common.split_petsc_argv(sys.argv[1:] if argv is None else argv)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 epilog="Other -options go to PETSc / gran-petsc.")
+    ap.add_argument("--n", type=int, default=40000, help="particles (default 40000)")
+    ap.add_argument("--nu", type=float, default=0.35)
+    ap.add_argument("--model", choices=("hertz", "nonlocal", "auto"), default="hertz")
+    ap.add_argument("--steps", type=int, default=125)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--every", type=int, default=5,
+                    help="write particles/contacts every k-th step (default 5)")
+    ap.add_argument("--np", type=int, default=2, dest="np_")
+    ap.add_argument("--budget", type=float, default=3600.0,
+                    help="wall-clock seconds for this invocation (default 3600)")
+    ap.add_argument("--fresh", action="store_true", help="discard an earlier run of this tag")
+    args = ap.parse_args(argv)
+
+    tag = f"n{args.n}_{args.model}_nu{args.nu:g}"
+    wd, out = WD / tag, OUT / tag
+    run_dir = wd / "run"
+    if args.fresh and wd.exists():
+        shutil.rmtree(wd)
+    wd.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    scene = wd / "scene.toml"
+    text = scene_toml(args.n, args.nu, args.model, args.steps, args.seed, args.every)
+    resume = (run_dir / "summary.csv").exists() and scene.exists() and scene.read_text() == text
+    scene.write_text(text)
+    (out / "scene.toml").write_text(text)
+
+    cmd = [common.CLI, "run", str(scene), "--out", str(run_dir),
+           "--resume" if resume else "--overwrite", *petsc]
+    if args.np_ > 1:
+        cmd = ["mpirun", "-n", str(args.np_), *cmd]
+    cmd = ["timeout", "-k", "30", str(int(args.budget)), *cmd]
+    log = out / "run.log"
+    env = dict(common.os.environ, **common.MPI_ENV)
+    l0, t0 = common.load1(), time.perf_counter()
+    with open(log, "a") as fh:
+        fh.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')}  {shlex.join(cmd)}\n")
+        fh.flush()
+        p = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env,
+                           cwd=str(common.ROOT))
+    wall = time.perf_counter() - t0
+    rows = common.read_summary(run_dir)
+    if (run_dir / "summary.csv").exists():
+        shutil.copy(run_dir / "summary.csv", out / "summary.csv")
+    status = {0: "finished", 124: "budget reached (resume with the same command)",
+              3: "solver stopped (see run.log)"}.get(p.returncode, f"exit {p.returncode}")
+    last = rows[-1] if rows else {}
+    row = {"tag": tag, "n": args.n, "model": args.model, "nu": args.nu, "np": args.np_,
+           "resumed": int(resume), "rc": p.returncode, "status": status,
+           "wall_s": round(wall, 1), "steps_done": int(last.get("step", -1)) if rows else -1,
+           "rho_last": last.get("rho", float("nan")),
+           "seconds_in_steps": round(sum(r["seconds"] for r in rows), 1),
+           "load1_before": l0, "load1_after": common.load1()}
+    prev = common.read_csv_rows(out / "runs.csv") if (out / "runs.csv").exists() else []
+    common.write_csv(out / "runs.csv", prev + [row], command=shlex.join(sys.argv))
+    print(f"{tag}: {status}; {row['steps_done']} of {args.steps} steps, rho "
+          f"{row['rho_last']}, {wall:.0f} s")
+    if rows:
+        pp = subprocess.run([common.PY, "-m", "gran_petsc.postprocess", str(run_dir),
+                             "--out", str(wd / "report")], capture_output=True, text=True,
+                            env=dict(env, MPLBACKEND="Agg"), cwd=str(common.ROOT))
+        (out / "postprocess.log").write_text(pp.stdout + pp.stderr)
+        for f in ("summary.md", "fit_coordination.csv", "fit_pressure.csv", "fit_forces.csv"):
+            if (wd / "report" / f).exists():
+                shutil.copy(wd / "report" / f, out / f)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
