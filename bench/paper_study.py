@@ -23,6 +23,7 @@ final rho, status), each CSV headed by the command, machine, date and commit.
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import shutil
 import subprocess
@@ -87,7 +88,7 @@ def main(argv=None):
         cmd = ["mpirun", "-n", str(args.np_), *cmd]
     cmd = ["timeout", "-k", "30", str(int(args.budget)), *cmd]
     log = out / "run.log"
-    env = dict(common.os.environ, **common.MPI_ENV)
+    env = dict(os.environ, **common.MPI_ENV)
     l0, t0 = common.load1(), time.perf_counter()
     with open(log, "a") as fh:
         fh.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')}  {shlex.join(cmd)}\n")
