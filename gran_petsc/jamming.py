@@ -7,9 +7,10 @@ and small deformations lead to a jammed configuration"):
     f_jam = p_jam (2R)^2 is unloaded (the bed rearranged without carrying load);
   * the increment grows x1.5 after an easy relaxation and halves after a failed one;
     relaxation slows down critically near the jamming point (10^4+ FIRE iterations at 1,000
-    spheres), so a relaxation that fails within its budget (-gran_jam_fire_max_it) still decides: p_top < 0.1 p_jam
-    counts as unloaded (relaxing further only lowers it), p_top >= p_jam as jammed (the final
-    polish below then solves it in full); only in between is the increment halved;
+    spheres), so a relaxation that fails within its budget (-gran_jam_fire_max_it) still
+    decides: p_top < 0.1 p_jam counts as unloaded (relaxing further only lowers it),
+    p_top >= p_jam as jammed (the final polish below then solves it in full); only in
+    between is the increment halved;
   * once a relaxed state carries p_top >= p_jam (default 1e-6 E) the bed is jammed; if the
     pressure overshot 10 p_jam, bisect the punch gap between the last unloaded and the
     jammed state (at most 6 times) to land in [p_jam, 10 p_jam];
@@ -81,6 +82,28 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
             relax(height, full)
             res, p = relax(height, final_solver)
         return res, p
+
+    def solve_jammed(height, critical):
+        """polish(); a critical jammed state that does not converge goes one increment
+        further (affine from the unconverged state), where the network is stiffer."""
+        nonlocal k
+        res, p = polish(height)
+        for _ in range(MAX_PUSH if critical else 0):
+            if res.converged:
+                break
+            status(k, height, p, res, f"jammed state not converged ({res.reason}); one more "
+                   "increment")
+            k += 1
+            x = system.X.getArray().reshape(-1, 3)
+            x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * ((height - inc) / height)
+            del x
+            height -= inc
+            system.X.copy(saved)
+            res, p = polish(height)
+        if not res.converged:
+            raise SolverFailure(f"the jammed state (rho {die.density(solid_volume, height):.4f}) "
+                                f"did not converge to the force tolerance: {res.reason}")
+        return height, res, p
 
     def status(k, height, p, res, note):
         log(f"jam {k:4d}  rho {die.density(solid_volume, height):.4f}  p_top {p:.3e} MPa  "
@@ -155,24 +178,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
                 status(k, h_mid, p_m, res_m, "jammed (bisection)" if p_m >= p_jam
                        else "unloaded (bisection)")
             saved.copy(system.X)
-            res, p = polish(h)
-            for _ in range(MAX_PUSH if critical else 0):
-                if res.converged:
-                    break
-                # at the critical point even the polish may not converge: the next increment
-                # (affine from the unconverged state) is stiffer and does
-                status(k, h, p, res, f"jammed state not converged ({res.reason}); one more "
-                       "increment")
-                k += 1
-                x = system.X.getArray().reshape(-1, 3)
-                x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * ((h - inc) / h)
-                del x
-                h -= inc
-                system.X.copy(saved)
-                res, p = polish(h)
-            if not res.converged:
-                raise SolverFailure(f"the jammed state (rho {die.density(solid_volume, h):.4f}) "
-                                    f"did not converge to the force tolerance: {res.reason}")
+            h, res, p = solve_jammed(h, critical)
             if p >= p_jam:
                 break
             # the unrelaxed state only looked jammed: relaxed in full it carries no load
