@@ -131,6 +131,7 @@ def run(scene_arg, out, resume=False, overwrite=False):
     scene = scene_from_arg(scene_arg)
     gopt.apply_scene(scene.solver)
     gopt.apply_builtin()
+    gopt.validate()
     out = Path(out).resolve()
     bed = load_bed(scene, comm)
     die = make_die(scene, bed)
@@ -232,6 +233,7 @@ def make_bed(scene_arg, out, jam=False, overwrite=False):
         raise UserError(f"{out}: the bed file must end in .csv or .h5")
     gopt.apply_scene(scene.solver)
     gopt.apply_builtin()
+    gopt.validate()
     bed = load_bed(scene, comm)
     die = make_die(scene, bed)
     attrs = {"die_radius": die.radius, "die_bottom": die.bottom, "die_height": die.height0,

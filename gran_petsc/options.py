@@ -56,6 +56,69 @@ GRAN_OPTIONS = {
     "gran_nl_anderson_m": ("5", "Anderson history length"),
 }
 
+# Allowed values: ("int"|"real", lowest, lowest is exclusive) or a tuple of choices.
+POSITIVE, NONNEG = (0, True), (0, False)
+CHECKS = {
+    "gran_method": ("lm", "newtontr", "newtontrdc", "newtonls", "ntr", "nls", "lmvm", "bncg",
+                    "fire"),
+    "gran_ftol": ("real", *POSITIVE), "gran_max_it": ("int", 1, False),
+    "gran_max_cuts": ("int", *NONNEG), "gran_overlap_floor": ("real", *NONNEG),
+    "gran_predictor": ("affine", "secant", "none"), "gran_fallback": ("fire", "none"),
+    "gran_fallback_ftol": ("real", *POSITIVE), "gran_fallback_max_it": ("int", 1, False),
+    "gran_fallback_nonlocal": ("coupled", "frozen"),
+    "gran_jam_fire_max_it": ("int", 1, False), "gran_skin": ("real", *POSITIVE),
+    "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),
+    "gran_mat_type": ("aij", "baij"), "gran_monitor": "bool",
+    "gran_lm_lambda0": ("real", *POSITIVE), "gran_lm_lambda_min": ("real", *POSITIVE),
+    "gran_lm_merit": ("energy", "residual"), "gran_lm_debug": "bool",
+    "gran_nl_max_outer": ("int", 1, False), "gran_nl_max_it": ("int", 1, False),
+    "gran_nl_max_sweeps": ("int", 1, False), "gran_nl_solver": ("jfnk", "outer", "method"),
+    "gran_nl_method": ("picard", "anderson", "ngmres"), "gran_nl_anderson_m": ("int", 1, False),
+}
+# options of our sub-solvers (PETSc objects with these prefixes), passed through to PETSc
+SUB_PREFIXES = ("gran_nl_x_", "gran_nl_snes_", "gran_nl_ksp_", "gran_nl_pc_")
+BOOL_WORDS = ("", "1", "0", "true", "false", "yes", "no", "on", "off")
+
+
+def _check(name, value):
+    rule = CHECKS[name]
+    if rule == "bool":
+        if value.lower() not in BOOL_WORDS:
+            return "expected true or false"
+        return None
+    if rule[0] in ("int", "real"):
+        kind, low, exclusive = rule
+        try:
+            v = int(value) if kind == "int" else float(value)
+        except ValueError:
+            return f"expected {'an integer' if kind == 'int' else 'a number'}"
+        if v != v or v in (float("inf"), float("-inf")) or v < low or (exclusive and v == low):
+            return f"expected {'an integer' if kind == 'int' else 'a finite number'} " \
+                   f"{'>' if exclusive else '>='} {low}"
+        return None
+    return None if value in rule else f"expected one of {', '.join(rule)}"
+
+
+def validate() -> None:
+    """Refuse bad values of our options and unknown -gran_ options (typos), as UserError."""
+    import difflib
+
+    from gran_petsc.errors import UserError
+
+    given = PETSc.Options().getAll()
+    for name in sorted(given):
+        if not name.startswith("gran_") or name.startswith(SUB_PREFIXES):
+            continue
+        if name not in GRAN_OPTIONS:
+            near = difflib.get_close_matches(name, GRAN_OPTIONS, n=1)
+            hint = f"; did you mean -{near[0]}?" if near else ""
+            raise UserError(f"unknown option -{name}{hint} (list: gran-petsc options)")
+        value = "" if given[name] is None else str(given[name])
+        why = _check(name, value)
+        if why:
+            raise UserError(f"-{name} {value!r}: {why}")
+
+
 SCENE_TO_OPTION = {"method": "gran_method", "tolerance": "gran_ftol",
                    "max_iterations": "gran_max_it", "max_cuts": "gran_max_cuts"}
 

@@ -61,3 +61,22 @@ def test_unknown_command_line_option_and_help():
     assert p.returncode == 2 and "Traceback" not in p.stderr
     p = gran("--help")
     assert "run" in p.stdout and "PETSc options" in p.stdout
+
+
+@pytest.mark.parametrize("option,value,message", [
+    ("-gran_max_it", "abc", "-gran_max_it 'abc': expected an integer"),
+    ("-gran_jam_fire_max_it", "-5", "-gran_jam_fire_max_it '-5': expected an integer >= 1"),
+    ("-gran_predictor", "foo", "expected one of affine, secant, none"),
+    ("-gran_ftol", "0", "-gran_ftol '0': expected a finite number > 0"),
+    ("-gran_skin", "nan", "-gran_skin 'nan': expected a finite number > 0"),
+    ("-gran_metod", "lm", "unknown option -gran_metod; did you mean -gran_method?"),
+])
+def test_bad_solver_option_fails_cleanly(tmp_path, option, value, message):
+    """Our PETSc options are checked before any work: one line, nothing written."""
+    out = tmp_path / "o"
+    p = gran("run", "default", "--out", out, option, value, check=False, timeout=60)
+    assert p.returncode == 2, p.stdout + p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in p.stderr + p.stdout, p.stderr
+    assert message in lines[0]
+    assert not out.exists()
