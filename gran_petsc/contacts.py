@@ -97,6 +97,14 @@ class Contacts:
                        - np.bincount(self.wp, fw[:, c], minlength=no)[:no])
         return g
 
+    def particle_stiffness(self, s: ContactState) -> np.ndarray:
+        """Sum of normal contact stiffnesses dP on each owned particle [n_owned] (the trace of
+        its diagonal block of K without the geometric term, over 1)."""
+        no = self.n_owned
+        return (np.bincount(self.a, s.dP, minlength=no)[:no]
+                + np.bincount(self.b, s.dP, minlength=no)[:no]
+                + np.bincount(self.wp, s.dPw, minlength=no)[:no])
+
     def energy(self, s: ContactState) -> float:
         """This rank's share of U = sum 2/5 P delta (frozen gamma_NL)."""
         e = 0.4 * (np.dot(self.weight, s.P * np.maximum(s.delta, 0.0))

@@ -10,7 +10,8 @@ Methods (option -gran_method):
               (K + lambda diag K) s = -g by KSP (CG); lambda adapts to the energy
               reduction ratio (Nielsen's rule).  Scale-invariant, so rattler-like particles
               with tiny stiffness do not shrink the steps of the rest.
-  fire        FIRE 2.0 damped dynamics (Guenole et al. 2020): cheap iterations that follow
+  fire        FIRE 2.0 damped dynamics (Guenole et al. 2020), masses = contact stiffness
+              (preconditioned by diag K): cheap iterations that follow
               rearrangements; used by the jamming protocol to approach the jammed state.
 The residual is the energy gradient g = -(net contact force); its Jacobian is K.  Convergence
 is force balance (-gran_ftol): max_i |g_i| < ftol * mean contact force, checked by our own
@@ -437,14 +438,20 @@ class LevenbergMarquardt:
 class Fire:
     """FIRE 2.0 (Guenole et al., Comput. Mater. Sci. 175 (2020) 109584) on the energy.
 
-    Unit masses; the time step starts at dt0 = 0.2/sqrt(k_max) (k_max: stiffest contact) and
-    adapts; no particle moves more than 0.02 mean radii per iteration.
+    Masses (-gran_fire_mass): "stiffness" gives each particle the sum of its contact
+    stiffnesses (at least the force-weighted mean one), at every iteration; this is FIRE
+    preconditioned by diag K, so a soft region relaxes at the pace of a stiff one instead of
+    the time step of the stiffest contact setting the pace for all (near jamming the
+    stiffnesses span decades).  dt starts at 0.2 and is at most 1 (M^-1 K has eigenvalues of
+    order 1).  "unit": unit masses, dt0 = 0.2/sqrt(k_max), at most 10 dt0.  No particle
+    moves more than 0.02 mean radii per iteration.
     """
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
 
     def __init__(self, eq):
         self.eq = eq
+        self.mass = gopt.get_str("gran_fire_mass")
 
     def getSolution(self):
         return self.eq.system.X
@@ -452,15 +459,36 @@ class Fire:
     def destroy(self):
         pass
 
+    def _masses(self, ev, kbar):
+        k = self.eq.system.contacts.particle_stiffness(ev.state)
+        return np.maximum(k, kbar)[:, None]
+
+    def _kbar_terms(self, ev):
+        """(sum P dP, sum P) of this rank: the force-weighted mean stiffness, which (unlike a
+        mean over contacts) is continuous as contacts open and close, so the masses do not
+        jump with contacts at round-off overlap and the run is the same on any rank count."""
+        if self.mass != "stiffness":
+            return 0.0, 0.0
+        c, s = self.eq.system.contacts, ev.state
+        return (float(np.dot(c.weight * s.P, s.dP) + np.dot(s.Pw, s.dPw)),
+                float(np.dot(c.weight, s.P) + s.Pw.sum()))
+
     def solve(self):
         eq, sysm = self.eq, self.eq.system
         part = sysm.part
         dmax = 0.02 * sysm.r_mean
         ev = sysm.evaluate()
-        s = ev.state
-        kmax = part.max(float(max(s.dP.max(initial=0.0), s.dPw.max(initial=0.0))))
-        dt0 = 0.2 / np.sqrt(kmax) if kmax > 0 else dmax
-        dt, dt_max, dt_min = dt0, 10 * dt0, 0.02 * dt0
+        if self.mass == "stiffness":
+            ksum, kcnt = part.sum_array(self._kbar_terms(ev))
+            kbar = ksum / kcnt if kcnt > 0 else 1.0
+            dt0, dt_max = 0.2, 1.0
+        else:
+            m = 1.0
+            s = ev.state
+            kmax = part.max(float(max(s.dP.max(initial=0.0), s.dPw.max(initial=0.0))))
+            dt0 = 0.2 / np.sqrt(kmax) if kmax > 0 else dmax
+            dt_max = 10 * dt0
+        dt, dt_min = dt0, 0.02 * dt0
         alpha, n_pos = self.ALPHA0, 0
         v = np.zeros((sysm.n_owned, 3))
         it = 0
@@ -470,23 +498,31 @@ class Fire:
                 reason = {1: "CONVERGED_FORCE_BALANCE", -1: "DIVERGED_NAN",
                           -2: "DIVERGED_MAX_IT"}[r]
                 return r == 1, reason, it, 0
-            f = -sysm.evaluate().grad
+            ev = sysm.evaluate()
+            if self.mass == "stiffness":
+                m = self._masses(ev, kbar)
+            f = -ev.grad
+            a = f / m
             x = sysm.X.getArray()            # owned rows, writable view
-            # one reduction for the three dot products, one for the two maxima
-            P, vv, ff = part.sum_array([np.vdot(f, v), np.vdot(v, v), np.vdot(f, f)])
+            # one reduction for the three dot products (mixing in the mass metric), one for
+            # the two maxima
+            P, vv, aa, ksum, kcnt = part.sum_array([np.vdot(f, v), np.vdot(v * m, v),
+                                                    np.vdot(a * m, a), *self._kbar_terms(ev)])
+            if kcnt > 0:
+                kbar = ksum / kcnt   # one iteration late: no extra reduction
             if P > 0:
                 n_pos += 1
                 if n_pos > self.N_DELAY:
                     dt = min(dt * self.F_INC, dt_max)
                     alpha *= self.F_ALPHA
-                v = (1 - alpha) * v + alpha * (np.sqrt(vv / ff) if ff > 0 else 0.0) * f
+                v = (1 - alpha) * v + alpha * (np.sqrt(vv / aa) if aa > 0 else 0.0) * a
             else:
                 n_pos = 0
                 dt = max(dt * self.F_DEC, dt_min)
                 alpha = self.ALPHA0
                 x -= 0.5 * dt * v.ravel()     # half step back (FIRE 2.0)
                 v[:] = 0.0
-            v += dt * f
+            v += dt * a
             step = dt * v
             moved = sysm.contacts.nl.max_displacement(x.reshape(-1, 3))
             big, moved = part.max_array([np.abs(step).max(initial=0.0), moved])
