@@ -10,7 +10,8 @@ and small deformations lead to a jammed configuration"):
     spheres), so a relaxation that fails within its budget (-gran_jam_fire_max_it) still
     decides: p_top < 0.1 p_jam counts as unloaded (relaxing further only lowers it),
     p_top >= p_jam as jammed (the final polish below then solves it in full); only in
-    between is the increment halved;
+    between is the increment halved, down to 1/32 R: there the state is taken as critical
+    and solved in full (halving further only creeps along the jamming point);
   * once a relaxed state carries p_top >= p_jam (default 1e-6 E) the bed is jammed; if the
     pressure overshot 10 p_jam, bisect the punch gap between the last unloaded and the
     jammed state (at most 6 times) to land in [p_jam, 10 p_jam];
@@ -60,6 +61,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
     fire.ftol, fire.f_unloaded = max(fire.ftol, APPROACH_FTOL), 0.01 * f_jam
     inc = jam_spec["increment"] * system.r_mean
     inc_max = 0.25 * system.r_mean
+    inc_critical = inc_max / 8
     h = die.height0
     saved = system.X.duplicate()
 
@@ -143,6 +145,15 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
                     status(k, h, p, res, f"jammed? (not relaxed: {res.reason}; solved in "
                            "full below)")
                     break
+                if not res.converged and inc <= inc_critical:
+                    # at the jamming point itself: smaller increments only creep (each
+                    # relaxation again fails its budget); solve this state in full instead
+                    h, p = h - inc, p_try
+                    system.X.copy(saved)
+                    critical = True
+                    status(k, h, p, res, f"critical (not relaxed: {res.reason}, increment at "
+                           "its floor; solved in full below)")
+                    break
                 if not res.converged:
                     saved.copy(system.X)
                     status(k, h - inc, p_try, res, f"not relaxed ({res.reason}); increment "
@@ -182,7 +193,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
             if p >= p_jam:
                 break
             # the unrelaxed state only looked jammed: relaxed in full it carries no load
-            status(k, h, p, res, "unloaded (relaxed in full); approach goes on")
+            status(k, h, p, res, "below p_jam (relaxed in full); approach goes on")
             h_loose = h
             system.X.copy(x_loose)
     finally:

@@ -149,3 +149,16 @@ def test_jamming_decides_when_relaxation_is_too_slow(tmp_path):
     assert abs(float(b[0]["rho"]) - float(a[0]["rho"])) < 0.01
     # far past jamming the two beds carry the same load (equilibria differ near jamming only)
     assert float(b[-1]["p_top"]) == pytest.approx(float(a[-1]["p_top"]), rel=0.1)
+
+
+def test_jamming_stops_creeping_at_the_critical_point(tmp_path):
+    """Unrelaxed states between 0.1 p_jam and p_jam halve the increment; at the floor (R/32)
+    they are solved in full instead of creeping on (found at 5,000 spheres: 10+ relaxations
+    of 20,000 FIRE iterations each, Delta rho ~ 5e-4 apart).  A high jamming pressure and a
+    small FIRE budget put this 64-sphere bed there."""
+    scene = JAM_SCENE.replace("[die]", "[jamming]\npressure = 0.05\n[die]")
+    out, p = run_scene(tmp_path, scene, timeout=120, extra=("-gran_jam_fire_max_it", "300"))
+    assert "increment at its floor" in p.stdout + p.stderr
+    rows = read_summary(out)
+    assert float(rows[0]["p_top"]) >= 0.05
+    assert all(float(r["residual"]) < 1e-6 for r in rows)
