@@ -16,8 +16,8 @@ and small deformations lead to a jammed configuration"):
     pressure overshot 10 p_jam, bisect the punch gap between the last unloaded and the
     jammed state (at most 6 times) to land in [p_jam, 10 p_jam];
   * the jammed state is then solved to the full force-balance tolerance: it is step 0; a
-    jammed state taken at the critical point that does not converge is compressed by further
-    increments (at most 6) until one does.
+    jammed state taken at the critical point that does not converge is compressed by R/4
+    more (at most 6 times) until one does.
 During the approach the force-balance tolerance is 1e-4 (the intermediate states are not
 results); only the jammed state is held to -gran_ftol.
 """
@@ -86,8 +86,8 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
         return res, p
 
     def solve_jammed(height, critical):
-        """polish(); a critical jammed state that does not converge goes one increment
-        further (affine from the unconverged state), where the network is stiffer."""
+        """polish(); a critical jammed state that does not converge goes R/4 further
+        (affine from the unconverged state), where the network is stiffer."""
         nonlocal k
         res, p = polish(height)
         for _ in range(MAX_PUSH if critical else 0):
@@ -97,9 +97,9 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
                    "increment")
             k += 1
             x = system.X.getArray().reshape(-1, 3)
-            x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * ((height - inc) / height)
+            x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * ((height - inc_max) / height)
             del x
-            height -= inc
+            height -= inc_max
             system.X.copy(saved)
             res, p = polish(height)
         if not res.converged:
@@ -136,8 +136,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
                     system.X.copy(x_loose)
                     status(k, h, p, res, f"unloaded (p_top < 0.1 p_jam; not relaxed: "
                            f"{res.reason})")
-                    inc = min(1.5 * inc, inc_max)
-                    continue
+                    continue        # near the jamming point: the increment does not grow
                 if not res.converged and p_try >= p_jam:
                     h, p = h - inc, p_try
                     system.X.copy(saved)
