@@ -97,7 +97,8 @@ class Compaction:
 
     def _solve_here(self):
         """Primary method; if it fails, FIRE follows the rearrangement to within
-        -gran_fallback_ftol and the primary method polishes from there."""
+        -gran_fallback_ftol and the primary method polishes from there; if that fails too,
+        FIRE converges to -gran_ftol (3x -gran_fallback_max_it) and the method checks."""
         res = self._solve_with(self.solver)
         if res.converged or self.fallback is None:
             return res
@@ -119,10 +120,26 @@ class Compaction:
             self.system.nl_frozen = False
             self.fallback.ftol, self.fallback.max_it = fb_ftol, fb_max_it
         again = self._solve_with(self.solver)
-        again.iterations += res.iterations + fb.iterations
-        again.linear_iterations += res.linear_iterations
+        its = res.iterations + fb.iterations
+        lin = res.linear_iterations + again.linear_iterations
+        reason = f"{res.reason}; fire {fb.reason}; {again.reason}"
+        if not again.converged and (nl is None or not nl.active):
+            # right after jamming (5,000 spheres, rho 0.61) LM does not polish FIRE's 1e-3
+            # state: each step sets off another rearrangement; FIRE goes all the way
+            its += again.iterations
+            self.fallback.ftol, self.fallback.max_it = self.solver.ftol, 3 * fb_max_it
+            try:
+                fb2 = self._solve_with(self.fallback)
+            finally:
+                self.fallback.ftol, self.fallback.max_it = fb_ftol, fb_max_it
+            its += fb2.iterations
+            again = self._solve_with(self.solver)
+            lin += again.linear_iterations
+            reason = f"{reason}; fire to ftol {fb2.reason}; {again.reason}"
+        again.iterations += its
+        again.linear_iterations = lin
         if not again.converged:
-            again.reason = f"{res.reason}; fire {fb.reason}; {again.reason}"
+            again.reason = reason
         return again
 
     def _place(self, lam_from, lam_to):

@@ -25,7 +25,8 @@ GRAN_OPTIONS = {
     "gran_fallback": ("fire", "when the method fails on a step: fire (FIRE follows the "
                       "rearrangement, then the method polishes) or none"),
     "gran_fallback_ftol": ("1e-3", "force residual FIRE aims for before handing back"),
-    "gran_fallback_max_it": ("20000", "FIRE iterations per fallback"),
+    "gran_fallback_max_it": ("20000", "FIRE iterations per fallback (3x when FIRE goes on to "
+                             "-gran_ftol after a failed polish)"),
     "gran_fallback_nonlocal": ("coupled", "nonlocal: FIRE fallback on the coupled forces "
                                "(gamma_NL solved each iteration, FIRE converges to "
                                "-gran_ftol, 3x -gran_fallback_max_it iterations) or frozen "
