@@ -55,7 +55,10 @@ def test_failing_rank_ends_the_job_quickly(tmp_path, scene):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signal_stops_after_last_complete_step(tmp_path, scene, sig):
+def test_signal_stops_after_last_complete_step(tmp_path, sig):
+    # 40 steps: with 12 the run once finished before the signal arrived
+    scene = tmp_path / "long.toml"
+    scene.write_text(bed500_scene(0.80, 40))
     out = tmp_path / "o"
     p = subprocess.Popen([GRAN, "run", scene, "--out", out], env=ENV,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -73,7 +76,7 @@ def test_signal_stops_after_last_complete_step(tmp_path, scene, sig):
     assert len(rows) >= 3
     assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
     p = gran("run", scene, "--out", out, "--resume", timeout=600)
-    assert len(read_summary(out)) == 13
+    assert len(read_summary(out)) == 41
 
 
 def test_unwritable_output_directory(tmp_path, scene):
