@@ -137,21 +137,16 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
                     status(k, h, p, res, f"unloaded (p_top < 0.1 p_jam; not relaxed: "
                            f"{res.reason})")
                     continue        # near the jamming point: the increment does not grow
-                if not res.converged and p_try >= p_jam:
+                # at the increment floor, smaller increments only creep along the jamming
+                # point (each relaxation failing its budget again): solve this state in full
+                if not res.converged and (p_try >= p_jam or inc <= inc_critical):
                     h, p = h - inc, p_try
                     system.X.copy(saved)
                     critical = True
-                    status(k, h, p, res, f"jammed? (not relaxed: {res.reason}; solved in "
-                           "full below)")
-                    break
-                if not res.converged and inc <= inc_critical:
-                    # at the jamming point itself: smaller increments only creep (each
-                    # relaxation again fails its budget); solve this state in full instead
-                    h, p = h - inc, p_try
-                    system.X.copy(saved)
-                    critical = True
-                    status(k, h, p, res, f"critical (not relaxed: {res.reason}, increment at "
-                           "its floor; solved in full below)")
+                    what = ("jammed? (not relaxed: " if p_try >= p_jam else
+                            "critical (not relaxed: ")
+                    extra = "" if p_try >= p_jam else ", increment at its floor"
+                    status(k, h, p, res, f"{what}{res.reason}{extra}; solved in full below)")
                     break
                 if not res.converged:
                     saved.copy(system.X)

@@ -109,16 +109,12 @@ class Compaction:
         frozen = gopt.get_str("gran_fallback_nonlocal") == "frozen"
         coupled = nl is not None and nl.active and not frozen
         self.system.nl_frozen = not coupled
-        fb_ftol, fb_max_it = self.fallback.ftol, self.fallback.max_it
-        if coupled:
+        try:
             # near a rearrangement the coupled Newton step fails even from a residual of
             # 1e-3 (bench/README.md): FIRE converges all the way, the method only checks
-            self.fallback.ftol, self.fallback.max_it = self.solver.ftol, 3 * fb_max_it
-        try:
-            fb = self._solve_with(self.fallback)
+            fb = self._fire(to_ftol=coupled)
         finally:
             self.system.nl_frozen = False
-            self.fallback.ftol, self.fallback.max_it = fb_ftol, fb_max_it
         again = self._solve_with(self.solver)
         its = res.iterations + fb.iterations
         lin = res.linear_iterations + again.linear_iterations
@@ -127,11 +123,7 @@ class Compaction:
             # right after jamming (5,000 spheres, rho 0.61) LM does not polish FIRE's 1e-3
             # state: each step sets off another rearrangement; FIRE goes all the way
             its += again.iterations
-            self.fallback.ftol, self.fallback.max_it = self.solver.ftol, 3 * fb_max_it
-            try:
-                fb2 = self._solve_with(self.fallback)
-            finally:
-                self.fallback.ftol, self.fallback.max_it = fb_ftol, fb_max_it
+            fb2 = self._fire(to_ftol=True)
             its += fb2.iterations
             again = self._solve_with(self.solver)
             lin += again.linear_iterations
@@ -141,6 +133,18 @@ class Compaction:
         if not again.converged:
             again.reason = reason
         return again
+
+    def _fire(self, to_ftol):
+        """The FIRE fallback: to -gran_fallback_ftol, or (to_ftol) all the way to the
+        method's tolerance with 3x the iterations."""
+        fb = self.fallback
+        saved = fb.ftol, fb.max_it
+        if to_ftol:
+            fb.ftol, fb.max_it = self.solver.ftol, 3 * fb.max_it
+        try:
+            return self._solve_with(fb)
+        finally:
+            fb.ftol, fb.max_it = saved
 
     def _place(self, lam_from, lam_to):
         """Move walls to lam_to and predict positions: affine with the punch, secant
