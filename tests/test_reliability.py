@@ -55,13 +55,13 @@ def test_failing_rank_ends_the_job_quickly(tmp_path, scene):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signal_stops_after_last_complete_step(tmp_path, sig):
-    # 40 steps: with 12 the run once finished before the signal arrived
-    scene = tmp_path / "long.toml"
-    scene.write_text(bed500_scene(0.80, 40))
+def test_signal_stops_after_last_complete_step(tmp_path, scene, sig):
     out = tmp_path / "o"
+    # a shell's background job (`... &`, as a CI runner may start the suite) inherits SIGINT
+    # ignored, and then the run rightly ignores it too: give the child the default back
     p = subprocess.Popen([GRAN, "run", scene, "--out", out], env=ENV,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     # wait until a few steps are done
     t0 = time.time()
     while time.time() - t0 < 120:
@@ -76,7 +76,7 @@ def test_signal_stops_after_last_complete_step(tmp_path, sig):
     assert len(rows) >= 3
     assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
     p = gran("run", scene, "--out", out, "--resume", timeout=600)
-    assert len(read_summary(out)) == 41
+    assert len(read_summary(out)) == 13
 
 
 def test_unwritable_output_directory(tmp_path, scene):
