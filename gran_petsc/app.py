@@ -113,13 +113,6 @@ def build_path(scene, bed, walls, disp, die):
     return path
 
 
-def _stiffness_option():
-    v = gopt.get_str("gran_stiffness")
-    if v not in ("exact", "spd", "auto"):
-        raise UserError(f"-gran_stiffness {v!r}: expected exact, spd or auto")
-    return v
-
-
 def run(scene_arg, out, resume=False, overwrite=False):
     """Run a scene; returns the summary rows (all ranks)."""
     from gran_petsc.equilibrium import Equilibrium
@@ -139,13 +132,11 @@ def run(scene_arg, out, resume=False, overwrite=False):
     check_geometry(bed, walls, scene.particles["max_overlap"])
     build_path(scene, bed, walls, disp, die)   # validates final_density before any work
     first = prepare_dir(out, scene, comm, resume=resume, overwrite=overwrite)
-    mat_type = gopt.get_str("gran_mat_type")
-    if mat_type not in ("aij", "baij"):
-        raise UserError(f"-gran_mat_type {mat_type!r}: expected aij or baij")
+    mat_type = gopt.get_str("gran_mat_type")   # values checked by gopt.validate()
     system = ParticleSystem(comm, bed, scene.materials, walls, skin=gopt.get_real("gran_skin"),
                             mat_type=mat_type,
                             overlap_floor=gopt.get_real("gran_overlap_floor"),
-                            stiffness=_stiffness_option())
+                            stiffness=gopt.get_str("gran_stiffness"))
     if scene.model["contact"] != "hertz":
         from gran_petsc.nonlocal_model import attach
 
@@ -246,7 +237,7 @@ def make_bed(scene_arg, out, jam=False, overwrite=False):
         walls, _, _ = make_walls(scene, die)
         system = ParticleSystem(comm, bed, scene.materials, walls,
                                 skin=gopt.get_real("gran_skin"),
-                                stiffness=_stiffness_option())
+                                stiffness=gopt.get_str("gran_stiffness"))
         res = run_jam(system, Equilibrium(system), die, scene.jamming, bed.solid_volume())
         x = system.part.allgather_owned(system.x_owned())[system.part.petsc_of_gid]
         bed = Bed(x=x, r=bed.r, species=bed.species)
