@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 from importlib import resources
 from pathlib import Path
 
@@ -148,7 +150,8 @@ def run(scene_arg, out, resume=False, overwrite=False):
 
         ckpt = read_checkpoint(out)
         if ckpt is None:
-            log(f"gran-petsc: --resume: no complete step in {out}; starting over")
+            if not (out / "jamming.h5").exists():
+                log(f"gran-petsc: --resume: no complete step in {out}; starting over")
             first = 0
         else:
             attrs, x = ckpt
@@ -160,19 +163,34 @@ def run(scene_arg, out, resume=False, overwrite=False):
                 system.set_walls(walls)
             if system.nonlocal_model is not None and attrs.get("nonlocal_active"):
                 system.nonlocal_model.active = True
-    if scene.particles["generator"] and scene.particles["jam"] and first <= 0:
-        from gran_petsc.jamming import jam
-
-        log(f"gran-petsc: jamming the generated bed of {bed.n} particles")
-        res = jam(system, solver, die, scene.jamming, bed.solid_volume())
-        die = Die(die.radius, die.center, die.bottom, res.height)
-        walls, disp, names = make_walls(scene, die)
-        system.set_walls(walls)
-    path = build_path(scene, bed, walls, disp, die)
     writer = ResultWriter(out, system, scene, names, comm, die=die)
     if resume and ckpt is None:
         # killed before the first checkpoint: drop whatever step 0 left (summary row, files)
         writer.restore(-1)
+    if scene.particles["generator"] and scene.particles["jam"] and first <= 0:
+        from gran_petsc.jamming import jam
+        from gran_petsc.output import read_jam_state
+
+        start = read_jam_state(out) if resume else None
+        if start is not None:
+            gids = system.part.owned_gid
+            start = (start[0], start[1][gids], start[2][gids])
+        else:
+            log(f"gran-petsc: jamming the generated bed of {bed.n} particles")
+        kill_at = os.environ.get("GRAN_PETSC_KILL_JAM")   # testing hook: SIGKILL itself
+
+        def checkpoint(state, X, X_loose):
+            writer.write_jam_state(state, X, X_loose)
+            if kill_at and int(kill_at) == state["punch_step"]:
+                os.kill(os.getpid(), signal.SIGKILL)
+
+        res = jam(system, solver, die, scene.jamming, bed.solid_volume(),
+                  checkpoint=checkpoint, start=start)
+        die = Die(die.radius, die.center, die.bottom, res.height)
+        walls, disp, names = make_walls(scene, die)
+        system.set_walls(walls)
+        writer.die = die
+    path = build_path(scene, bed, walls, disp, die)
     if ckpt is not None:
         from gran_petsc.output import read_initial_positions
 

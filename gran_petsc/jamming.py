@@ -20,6 +20,10 @@ and small deformations lead to a jammed configuration"):
     more (at most 6 times) until one does.
 During the approach the force-balance tolerance is 1e-4 (the intermediate states are not
 results); only the jammed state is held to -gran_ftol.
+
+Before each punch step the approach's state (gap, increment, pressure, positions) goes to
+``checkpoint`` (the run's jamming.h5); ``start`` is such a state, read back by --resume: at
+40,000 spheres the jamming alone takes hours, so a killed run goes on from there.
 """
 
 from __future__ import annotations
@@ -47,8 +51,11 @@ class JamResult:
     seconds: float
 
 
-def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
-    """Jam the bed; ``solver`` (the run's method) polishes the jammed state, FIRE approaches."""
+def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
+        start=None) -> JamResult:
+    """Jam the bed; ``solver`` (the run's method) polishes the jammed state, FIRE approaches.
+    checkpoint(state, X, X_loose) is called before each punch step; start = (state, x,
+    x_loose) (owned rows) resumes the approach where such a call left it."""
     from gran_petsc.equilibrium import Equilibrium
 
     t0 = time.perf_counter()
@@ -76,6 +83,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
     def polish(height):
         """The jammed state to the full tolerance: the run's method; if it fails, FIRE all the
         way to the tolerance and the method again (as in a load step, loading.Compaction)."""
+        final_solver.reset()   # depends only on its start: a resumed jamming is the same
         res, p = relax(height, final_solver)
         if not res.converged:
             saved.copy(system.X)
@@ -114,13 +122,26 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log) -> JamResult:
     x_loose = system.X.duplicate()   # last unloaded state (at gap h_loose)
     k = 0
     try:
-        res, p = relax(h)
+        if start is None:
+            res, p = relax(h)
+            system.X.copy(x_loose)
+            h_loose = h
+        else:
+            st, x, xl = start
+            h, p, inc, k, h_loose = (float(st["height"]), float(st["p_top"]),
+                                     float(st["increment"]), int(st["punch_step"]),
+                                     float(st["height_loose"]))
+            system.X.setArray(x.ravel())
+            x_loose.setArray(xl.ravel())
+            log(f"jam: resuming the approach after punch step {k} (rho "
+                f"{die.density(solid_volume, h):.4f}, p_top {p:.3e} MPa)")
         system.X.copy(saved)
-        system.X.copy(x_loose)
-        h_loose = h
         while True:
             critical = False
             while p < p_jam:
+                if checkpoint is not None:
+                    checkpoint({"height": h, "p_top": p, "increment": inc, "punch_step": k,
+                                "height_loose": h_loose}, system.X, x_loose)
                 k += 1
                 if k > jam_spec["max_steps"]:
                     raise SolverFailure(

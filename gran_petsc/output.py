@@ -8,6 +8,9 @@ Layout (README "Output"):
   steps/step_<k>.h5 /particles/x, /walls/{force,point}, /contacts/{i,j,force,overlap,gamma_nl,
                     radius}; attrs step, rho, complete
   checkpoint.h5     the last converged state (positions, gamma_NL), for --resume
+  jamming.h5        while the punch jams a generated bed: the approach's last decided state
+                    (punch gap, increment, positions), so --resume continues an interrupted
+                    jamming; removed when the run completes
   results.xdmf      ParaView index over the step files (gran_petsc.xdmf), with side files
                     steps/step_<k>_xdmf.h5 holding derived arrays (lines, wall geometry)
 
@@ -34,7 +37,7 @@ from gran_petsc.errors import UserError
 SUMMARY_COLUMNS = ["step", "rho", "p_top", "p_bottom", "p_wall", "z_mean", "n_pp", "n_pw",
                    "newton_its", "residual", "seconds", "model", "nl_sweeps", "gamma_nl_max"]
 OUR_FILES = ["scene.toml", "run.json", "summary.csv", "results.h5", "results.xdmf",
-             "checkpoint.h5", "steps", "figures", "log.txt"]
+             "checkpoint.h5", "jamming.h5", "steps", "figures", "log.txt"]
 
 
 class OutputError(UserError):
@@ -315,6 +318,16 @@ class ResultWriter:
                           {k: v for k, v in contacts.items()
                            if k in ("contacts/i", "contacts/j", "contacts/gamma_nl")}, {})
 
+    def write_jam_state(self, state: dict, X, X_loose):
+        """The jamming approach's state (jamming.jam's checkpoint): scalars and the
+        current and last unloaded positions, in bed order like checkpoint.h5."""
+        part = self.system.part
+        blocks = part.to_gid_blocks(np.column_stack([X.getArray().reshape(-1, 3),
+                                                     X_loose.getArray().reshape(-1, 3)]))
+        self._write_frame(self.out / "jamming.h5", {**state, "scene_hash": self.scene.hash},
+                          {"particles/x": blocks[:, :3], "particles/x_loose": blocks[:, 3:]},
+                          {}, {})
+
     # resume ---------------------------------------------------------------------------------
     def restore(self, last: int):
         """After a crash: keep steps <= last (the checkpoint's), drop anything later or
@@ -399,6 +412,8 @@ class ResultWriter:
 
     def finish(self, status: str):
         if self.comm.rank == 0:
+            if status == "complete" and (self.out / "jamming.h5").exists():
+                (self.out / "jamming.h5").unlink()
             p = self.out / "run.json"
             meta = json.loads(p.read_text()) if p.exists() else {}
             meta["status"] = status
@@ -429,6 +444,22 @@ def read_checkpoint(out: Path):
     except OSError as e:
         raise UserError(f"--resume: {path} is unreadable ({e}); start again without --resume")
     return attrs, x
+
+
+def read_jam_state(out: Path):
+    """An interrupted jamming's last state: (attrs, x, x_loose) in bed order, or None."""
+    h5py = _h5()
+    path = Path(out) / "jamming.h5"
+    if not path.exists():
+        return None
+    try:
+        with h5py.File(path, "r") as f:
+            if not f.attrs.get("complete"):
+                return None
+            return dict(f.attrs), f["particles/x"][...], f["particles/x_loose"][...]
+    except (OSError, KeyError) as e:
+        raise UserError(f"--resume: {path} is unreadable ({e}); delete it to jam the bed "
+                        "again from the start")
 
 
 def read_initial_positions(out: Path):

@@ -24,6 +24,23 @@ ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIR
 
 BED500 = ROOT / "tests" / "data" / "bed_jammed_500.csv"
 
+# a generated 64-sphere bed jammed by the punch (14 punch steps, ~2 s)
+JAM_SCENE = """
+[material]
+E = 1000.0
+nu = 0.2
+[particles]
+generator = "ballistic"
+count = 64
+radius = 0.1
+seed = 659924
+[die]
+radius = 0.3462
+final_density = 0.8126
+[load]
+steps = 5
+"""
+
 
 def bed500_scene(final_density, steps, tail=""):
     """The committed jammed 500-sphere bed in its die (E 7 GPa, nu 0.35); `tail` adds

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import read_summary, run_scene
+from conftest import JAM_SCENE, read_summary, run_scene
 
 BED = Path(__file__).parent / "data" / "bed_500_rho072.csv"
 SCENE = f"""
@@ -96,21 +96,6 @@ def test_same_result_on_any_rank_count(runs, np_):
         assert diff < 1e-4 * fm
 
 
-JAM_SCENE = """
-[material]
-E = 1000.0
-nu = 0.2
-[particles]
-generator = "ballistic"
-count = 64
-radius = 0.1
-seed = 659924
-[die]
-radius = 0.3462
-final_density = 0.8126
-[load]
-steps = 5
-"""
 
 
 def test_jamming_on_two_ranks_matches_one(tmp_path):

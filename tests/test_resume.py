@@ -9,7 +9,7 @@ import time
 
 import h5py
 import pytest
-from conftest import ENV, GRAN, bed500_scene, gran, read_summary
+from conftest import ENV, GRAN, JAM_SCENE, bed500_scene, gran, read_summary
 
 SCENE = bed500_scene(0.70, 12)
 COLS = ["step", "rho", "p_top", "p_bottom", "p_wall", "z_mean", "n_pp", "n_pw", "newton_its",
@@ -83,3 +83,29 @@ def test_kill_before_the_first_checkpoint(tmp_path):
     (out / "summary.csv").write_text("\n".join(lines[:2]) + "\n")
     gran("run", tmp_path / "s.toml", "--out", out, "--resume", timeout=300)
     assert [[r[c] for c in COLS] for r in read_summary(out)] == [[r[c] for c in COLS] for r in ref]
+
+
+@pytest.mark.parametrize("np_", [1, 2])
+def test_killed_jamming_resumes_where_it_stopped(tmp_path, np_):
+    """At 40,000 spheres the jamming alone takes hours: a run killed (SIGKILL) during it
+    goes on from jamming.h5, the last punch step before the kill, and ends exactly where
+    the uninterrupted run does (same punch decisions, same load steps)."""
+    (tmp_path / "s.toml").write_text(JAM_SCENE)
+    ref, out = tmp_path / "ref", tmp_path / "part"
+    gran("run", tmp_path / "s.toml", "--out", ref, np_=np_, timeout=300)
+    env = dict(ENV, GRAN_PETSC_KILL_JAM="9")   # the testing hook kills after punch step 9
+    cmd = [GRAN, "run", str(tmp_path / "s.toml"), "--out", str(out)]
+    if np_ > 1:
+        cmd = ["mpirun", "-n", str(np_), *cmd]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode != 0 and "jam    9" in p.stdout and "jammed:" not in p.stdout
+    assert (out / "jamming.h5").exists() and not (out / "checkpoint.h5").exists()
+    with h5py.File(out / "jamming.h5", "r") as f:
+        assert f.attrs["punch_step"] == 9 and f["particles/x"].shape == (64, 3)
+    r = gran("run", tmp_path / "s.toml", "--out", out, "--resume", np_=np_, timeout=300)
+    log = r.stdout + r.stderr
+    assert "resuming the approach after punch step 9" in log and "jam    9 " not in log
+    assert "jam   10 " in log
+    assert [[x[c] for c in COLS] for x in read_summary(out)] == \
+        [[x[c] for c in COLS] for x in read_summary(ref)]
+    assert not (out / "jamming.h5").exists()      # removed once the run completed
