@@ -14,9 +14,11 @@ the die radius scales as N^(1/3) (same bed aspect ratio and wall fraction).
 The run goes through the CLI (`mpirun -n NP gran-petsc run`), under a wall-clock --budget
 (seconds; the run is stopped there, its converged steps stay); run the same command again
 to go on: it resumes from the last checkpoint.  Afterwards `postprocess` writes the tables
-next to the paper's numbers (physics.md) into the run's report/ folder.  This script writes
-bench/results/paper_study/<tag>/: the scene, the full log, summary.csv, the postprocess
-summary.md and its fit tables, and runs.csv (one row per invocation: wall time, steps done,
+next to the paper's numbers (physics.md) into the run's report/ folder, once with rho_c
+fitted (the paper's way) and once with rho_c fixed at the measured jamming point (step 0,
+`postprocess --rho-c start`; files *_rhoc_start.*); --report-only redoes just that.  This
+script writes bench/results/paper_study/<tag>/: the scene, the full log, summary.csv, the
+postprocess summary.md and its fit tables, and runs.csv (one row per invocation: wall time, steps done,
 final rho, status), each CSV headed by the command, machine, date and commit.
 """
 
@@ -67,11 +69,18 @@ def main(argv=None):
     ap.add_argument("--budget", type=float, default=3600.0,
                     help="wall-clock seconds for this invocation (default 3600)")
     ap.add_argument("--fresh", action="store_true", help="discard an earlier run of this tag")
+    ap.add_argument("--report-only", action="store_true",
+                    help="do not run: only postprocess the run as it stands")
     args = ap.parse_args(argv)
 
     tag = f"n{args.n}_{args.model}_nu{args.nu:g}"
     wd, out = WD / tag, OUT / tag
     run_dir = wd / "run"
+    if args.report_only:
+        if not common.read_summary(run_dir):
+            ap.error(f"--report-only: no run of {tag} in {run_dir}")
+        report(run_dir, wd, out, dict(os.environ, **common.MPI_ENV))
+        return 0
     if args.fresh and wd.exists():
         shutil.rmtree(wd)
     wd.mkdir(parents=True, exist_ok=True)
@@ -113,14 +122,26 @@ def main(argv=None):
     print(f"{tag}: {status}; {row['steps_done']} of {args.steps} steps, rho "
           f"{row['rho_last']}, {wall:.0f} s")
     if rows:
-        pp = subprocess.run([common.PY, "-m", "gran_petsc.postprocess", str(run_dir),
-                             "--out", str(wd / "report")], capture_output=True, text=True,
-                            env=dict(env, MPLBACKEND="Agg"), cwd=str(common.ROOT))
-        (out / "postprocess.log").write_text(pp.stdout + pp.stderr)
-        for f in ("summary.md", "fit_coordination.csv", "fit_pressure.csv", "fit_forces.csv"):
-            if (wd / "report" / f).exists():
-                shutil.copy(wd / "report" / f, out / f)
+        report(run_dir, wd, out, env)
     return 0
+
+
+def report(run_dir, wd, out, env):
+    """postprocess twice: rho_c fitted (the paper's way) -> summary.md, fit_*.csv; and
+    rho_c fixed at the measured jamming point (step 0) -> *_rhoc_start.*"""
+    logs = []
+    for variant, extra, suffix in (("report", [], ""),
+                                   ("report_rhoc_start", ["--rho-c", "start"], "_rhoc_start")):
+        cmd = [common.PY, "-m", "gran_petsc.postprocess", str(run_dir), "--out",
+               str(wd / variant), *extra]
+        pp = subprocess.run(cmd, capture_output=True, text=True,
+                            env=dict(env, MPLBACKEND="Agg"), cwd=str(common.ROOT))
+        logs.append(f"$ {shlex.join(cmd)}\n{pp.stdout}{pp.stderr}")
+        for f in ("summary.md", "fit_coordination.csv", "fit_pressure.csv", "fit_forces.csv"):
+            if (wd / variant / f).exists():
+                stem, ext = f.rsplit(".", 1)
+                shutil.copy(wd / variant / f, out / f"{stem}{suffix}.{ext}")
+    (out / "postprocess.log").write_text("\n".join(logs))
 
 
 if __name__ == "__main__":

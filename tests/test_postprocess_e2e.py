@@ -227,3 +227,23 @@ def test_bad_option_values(run_dir):
     assert p.returncode == 2 and "Traceback" not in p.stderr
     p = _pp(run_dir, "--rho", "7", "--out", run_dir / "never")
     assert p.returncode == 2 and "relative density" in p.stderr
+    p = _pp(run_dir, "--rho-c", "1.5", "--out", run_dir / "never")
+    assert p.returncode == 2 and "relative density" in p.stderr and "Traceback" not in p.stderr
+    assert not (run_dir / "never").exists()
+
+
+def test_rho_c_fixed_at_the_start(run_dir, tmp_path):
+    """--rho-c start fixes Eq. 3's rho_c at the first step's density (a jammed bed's
+    jamming density); Eq. 6 uses the same rho_c."""
+    p = _pp(run_dir, "--rho-c", "start", "--out", tmp_path / "f")
+    assert p.returncode == 0, p.stdout + p.stderr
+    rho0 = float(_rows(run_dir / "summary.csv")[0]["rho"])
+    rows = _rows(tmp_path / "f" / "fit_coordination.csv")
+    eq3 = {r["parameter"]: r for r in rows if r["law"] == "Eq. 3"}
+    assert eq3["rho_c"]["status"] == "fixed" and float(eq3["rho_c"]["value"]) == \
+        pytest.approx(rho0, rel=1e-9)
+    assert set(eq3) == {"rho_c", "Z_c", "Z_0", "theta"}
+    md = (tmp_path / "f" / "summary.md").read_text()
+    assert "ρc fixed (the run's first step (--rho-c start))" in md
+    assert "fixed: the run's first step (--rho-c start)" in md
+

@@ -41,6 +41,26 @@ def test_eq3_recovers_parameters_and_ci_shrinks():
     assert abs(out[1]["theta"] - 0.5009) < 0.05
 
 
+def test_eq3_with_rho_c_fixed_recovers_the_rest():
+    """rho_c fixed (the measured jamming density): Zc, Z0, theta come back inside their
+    intervals, tighter than with rho_c free on the same data; points below rho_c are left
+    out."""
+    rng = np.random.default_rng(10)
+    rho = np.linspace(0.5878, 0.90, 60)
+    z = F.eq3(rho, *PAPER_EQ3.values()) + rng.normal(0.0, 0.05, len(rho))
+    rho_all, z_all = np.r_[0.57, 0.58, rho], np.r_[4.0, 4.1, z]   # below rho_c: ignored
+    fixed = F.fit_eq3(rho_all, z_all, rho_c=PAPER_EQ3["rho_c"])
+    free = F.fit_eq3(rho, z)
+    rest = {k: v for k, v in PAPER_EQ3.items() if k != "rho_c"}
+    _check(fixed, rest)
+    assert fixed.names == ["Z_c", "Z_0", "theta"] and fixed.n == len(rho)
+    assert fixed["rho_c"] == PAPER_EQ3["rho_c"] and fixed.fmt("rho_c").endswith("(fixed)")
+    assert [r["status"] for r in fixed.rows()][-1] == "fixed"
+    for k in rest:
+        assert fixed.half_width(k) < free.half_width(k)
+    assert not F.fit_eq3(rho[:3], z[:3], rho_c=0.5878).ok
+
+
 def test_eq5_recovers_parameters_with_zc_fixed():
     rng = np.random.default_rng(5)
     out = []

@@ -53,6 +53,18 @@ def parse_rho(text):
     return vals
 
 
+def parse_rho_c(text):
+    if text in ("fit", "start"):
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: fit, start, or a density such as 0.59")
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: a relative density in (0, 1)")
+    return v
+
+
 def make_parser():
     p = argparse.ArgumentParser(prog="postprocess", description=DESCRIPTION,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -68,6 +80,11 @@ def make_parser():
                         "spread from the first to the last step)")
     p.add_argument("--neighbor-cutoff", type=float, default=1.2, metavar="C",
                    help="nearest neighbours: centres closer than C*(R_i+R_j) (default 1.2)")
+    p.add_argument("--rho-c", type=parse_rho_c, default="fit", metavar="RHO_C",
+                   help="rho_c of Eq. 3 (and so of Eqs. 5, 6): fit (all four parameters "
+                        "free, the paper's way; default), start (fixed at the run's first "
+                        "step: the measured jamming density of a bed the punch jammed), or a "
+                        "value")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output directory (default DIR/figures; DIR/figures/comparison for "
                         "several runs)")
@@ -86,7 +103,7 @@ def main(argv=None) -> int:
     gap_r, gap_mm = args.gap
     opt = Options(eps_tol=args.eps_tol, gap=gap_r if gap_r is not None else 4.0, gap_mm=gap_mm,
                   rho=args.rho, neighbor_cutoff=args.neighbor_cutoff, dpi=args.dpi,
-                  quiet=args.quiet)
+                  quiet=args.quiet, rho_c=args.rho_c)
     try:
         rep = postprocess(args.dirs, out=args.out, options=opt)
     except PostprocessError as e:

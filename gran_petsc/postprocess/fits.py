@@ -8,6 +8,7 @@ message ("n/a (too few points)") instead of raising.
 
 Regression laws (least squares on the values, unweighted):
   Eq. 3   Z - Zc = Z0 (rho - rhoc)^theta                 params rho_c, Z_c, Z_0, theta
+          (or rho_c fixed, e.g. at the measured jamming density: Z_c, Z_0, theta)
   Eq. 5   N - Nc = N0 (Z - Zc)^eps, Zc fixed (Eq. 3)      params N_c, N_0, epsilon
   Eq. 6   sigma = K_H (rho-rhoc)^b_H [+ K_NL (rho-rhoc)^b_NL], rhoc fixed (Eq. 3 of the run);
           Hertz: K_H, beta_H free; nonlocal: K_H, beta_H fixed (Hertz run), K_NL, beta_NL free
@@ -187,13 +188,17 @@ def eq3(rho, rho_c, z_c, z_0, theta):
 RHO_C_MIN = 0.5
 
 
-def fit_eq3(rho, z, rho_c_min=RHO_C_MIN):
+def fit_eq3(rho, z, rho_c_min=RHO_C_MIN, rho_c=None):
     """Fit Eq. 3 with all four parameters free: rho_c in [rho_c_min, min(rho)) (default
     0.5, below random loose packing: no sphere packing jams there), theta in [0.05, 3].
+    With ``rho_c`` given (e.g. the measured jamming density) it is fixed and Zc, Z0, theta
+    are fitted to the points with rho >= rho_c.
 
     The start is the best point of a (rho_c, theta) grid where Zc, Z0 follow by linear least
     squares (variable projection), so the nonlinear fit does not depend on a guess.
     """
+    if rho_c is not None:
+        return _fit_eq3_fixed(rho, z, float(rho_c))
     names = ["rho_c", "Z_c", "Z_0", "theta"]
     rho, z = _clean(rho, z)
     n = len(rho)
@@ -222,6 +227,39 @@ def fit_eq3(rho, z, rho_c_min=RHO_C_MIN):
     except (RuntimeError, ValueError) as e:
         return _na("Eq. 3", names, n, f"n/a (fit failed: {e})")
     return _finish("Eq. 3", names, popt, pcov, n, rss, at_bound=at)
+
+
+def _fit_eq3_fixed(rho, z, rho_c):
+    names = ["Z_c", "Z_0", "theta"]
+    fixed = {"rho_c": rho_c}
+    rho, z = _clean(rho, z)
+    if not math.isfinite(rho_c):
+        return _na("Eq. 3", names, len(rho), "n/a (rho_c not finite)", fixed)
+    keep = rho >= rho_c
+    rho, z = rho[keep], z[keep]
+    n = len(rho)
+    if n < len(names) + 1 or np.ptp(rho) <= 0:
+        return _na("Eq. 3", names, n, fixed=fixed)
+    d = rho - rho_c
+    best = None
+    for th in np.linspace(0.05, 3.0, 120):
+        A = np.column_stack([np.ones(n), d ** th])
+        coef, *_ = np.linalg.lstsq(A, z, rcond=None)
+        r = z - A @ coef
+        if coef[1] > 0 and (best is None or r @ r < best[0]):
+            best = (r @ r, coef[0], coef[1], th)
+    if best is None:
+        return _na("Eq. 3", names, n, "n/a (Z does not increase with rho)", fixed)
+
+    def f(x, z_c, z_0, theta):
+        return eq3(x, rho_c, z_c, z_0, theta)
+
+    try:
+        popt, pcov, rss, at = _curve_fit(f, rho, z, best[1:],
+                                         ([-np.inf, 1e-9, 0.05], [np.inf, np.inf, 3.0]))
+    except (RuntimeError, ValueError) as e:
+        return _na("Eq. 3", names, n, f"n/a (fit failed: {e})", fixed)
+    return _finish("Eq. 3", names, popt, pcov, n, rss, fixed, at)
 
 
 # ---------------------------------------------------------------------------------------------

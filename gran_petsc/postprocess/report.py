@@ -60,6 +60,7 @@ class Options:
     dpi: int = 120
     figures: bool = True
     quiet: bool = True
+    rho_c: object = "fit"            # Eq. 3's rho_c: "fit" (free), "start" (first step), float
 
     def gap_of(self, run: Run) -> float:
         return self.gap_mm if self.gap_mm is not None else self.gap * run.mean_radius
@@ -292,7 +293,7 @@ def analyze_run(run: Run, opt: Options, chosen_steps=None) -> RunAnalysis:
         an.z_source = "summary.csv (no contact data in results.h5)"
         run.notes.append("Z-bar taken from summary.csv: results.h5 holds no contacts")
     ps = an.per_step
-    an.eq3 = F.fit_eq3(ps["rho"], ps["z_mean"])
+    an.eq3 = F.fit_eq3(ps["rho"], ps["z_mean"], rho_c=_fixed_rho_c(run, opt))
     zc = an.eq3.get("Z_c")
     an.eq5_geo = F.fit_eq5(ps.get("z_mean", []), ps.get("nbar_geo", np.full(len(ps["rho"]),
                                                                             np.nan)), zc)
@@ -300,6 +301,22 @@ def analyze_run(run: Run, opt: Options, chosen_steps=None) -> RunAnalysis:
                                                         np.full(len(ps["rho"]), np.nan)), zc)
     an.seconds = time.perf_counter() - t0
     return an
+
+
+def _fixed_rho_c(run: Run, opt: Options):
+    """None (Eq. 3 fits rho_c), the run's first-step density (--rho-c start: for a bed the
+    punch jammed, the measured jamming density), or the given value."""
+    if opt.rho_c == "fit":
+        return None
+    if opt.rho_c == "start":
+        s = run.summary
+        return float(s["rho"][int(np.argmin(s["step"]))]) if len(s["step"]) else float("nan")
+    return float(opt.rho_c)
+
+
+def _rho_c_source(opt: Options):
+    return {"fit": "from Eq. 3", "start": "fixed: the run's first step (--rho-c start)"}.get(
+        opt.rho_c, "fixed by --rho-c")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -522,15 +539,19 @@ def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds):
     L.append("## 1. Mechanical coordination number (paper Fig. 3)\n")
     L.append("Z counts particle–particle contacts with (γ + γ_NL)_+/(R_i+R_j) > eps_tol; "
              "Z̄ is the mean over bulk particles (centre farther than Gap from every wall "
-             "surface), rattlers included. Fit of Eq. 3, Z̄ − Z̄c = Z̄0 (ρ − ρc)^θ, all four "
-             "parameters free (ρc in [0.5, smallest ρ of the run); a parameter that ends on "
-             "its bound is marked 'at bound': ill-determined by the data).\n")
+             "surface), rattlers included. Fit of Eq. 3, Z̄ − Z̄c = Z̄0 (ρ − ρc)^θ, "
+             + ("all four parameters free (ρc in [0.5, smallest ρ of the run)"
+                if opt.rho_c == "fit" else
+                "ρc fixed (" + _rho_c_source(opt).removeprefix("fixed: ")
+                + "), Z̄c, Z̄0, θ fitted to the steps with ρ ≥ ρc")
+             + "; a parameter that ends on its bound is marked 'at bound': ill-determined "
+             "by the data).\n")
     for an in analyses:
         pv = (paper_values(an.run.nu0) or {}) if an.run.model == "hertz" else {}
         L.append(f"**{an.title}** — Eq. 3 (Z̄ from {an.z_source}, {an.eq3.n} points)\n")
         L.append(_md_table(["parameter", "fitted [95 % CI]", "paper (Hertz)"],
                            [[k, an.eq3.fmt(k), _p(pv.get("Eq. 3", {}).get(k))]
-                            for k in an.eq3.names]) + "\n")
+                            for k in [*an.eq3.fixed, *an.eq3.names]]) + "\n")
     L.append("**Nearest neighbours N̄ (Eqs. 4–5).** Definition used (geometric): j is a "
              "nearest neighbour of i when |x_i − x_j| < "
              f"{opt.neighbor_cutoff:g}·(R_i + R_j), counted for bulk particles over all "
@@ -590,7 +611,7 @@ def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds):
     # 3. pressures
     L.append("## 3. Punch and die-wall pressures (paper Fig. 5)\n")
     L.append("Eq. 6, σ = K_H(ρ − ρc)^β_H + K_NL(ρ − ρc)^β_NL, least squares on σ (MPa) over "
-             "the summary.csv rows with ρ > ρc; ρc from the run's own Eq. 3 fit. Hertz runs "
+             "the summary.csv rows with ρ > ρc; ρc of the run's Eq. 3 (fitted, or fixed by --rho-c). Hertz runs "
              "fit K_H, β_H; nonlocal runs fit K_NL, β_NL with K_H, β_H fixed from the Hertz "
              "run. Eq. 7: K_H = E/(2π(1 − ν²)), β_H = 3/2.\n")
     for an in analyses:
@@ -609,7 +630,8 @@ def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds):
         note = f" — {an.eq6_ref}" if an.eq6_ref else ""
         warn = " (ρc at the bound of its range: ill-determined by Z̄ alone)" \
             if "rho_c" in an.eq3.at_bound else ""
-        L.append(f"**{an.title}** (ρc = {_p(an.eq3.get('rho_c'))} from Eq. 3{warn}){note}\n")
+        L.append(f"**{an.title}** (ρc = {_p(an.eq3.get('rho_c'))} {_rho_c_source(opt)}"
+                 f"{warn}){note}\n")
         L.append(_md_table(["pressure", "parameter", "fitted [95 % CI]", "Eq. 7", "paper"],
                            rows) + "\n")
         if an.eq6_free:
@@ -772,6 +794,9 @@ def _check_options(opt: Options):
         raise PostprocessError(f"--gap {opt.gap}: must be >= 0")
     if not (opt.neighbor_cutoff > 0 and math.isfinite(opt.neighbor_cutoff)):
         raise PostprocessError("--neighbor-cutoff: must be > 0")
+    if not (opt.rho_c in ("fit", "start") or (isinstance(opt.rho_c, float)
+                                               and 0 < opt.rho_c < 1)):
+        raise PostprocessError(f"--rho-c {opt.rho_c}: fit, start, or a density in (0, 1)")
     if opt.rho is not None:
         for v in opt.rho:
             if not (0 < v <= 1.5):
