@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from petsc4py import PETSc
 
+from gran_petsc.scene import METHODS
+
 # Our own options (prefix gran_), with built-in defaults and meaning.
 GRAN_OPTIONS = {
     "gran_method": ("lm", "equilibrium solver: lm (Levenberg-Marquardt trust region), "
@@ -62,8 +64,7 @@ GRAN_OPTIONS = {
 # Allowed values: ("int"|"real", lowest, lowest is exclusive) or a tuple of choices.
 POSITIVE, NONNEG = (0, True), (0, False)
 CHECKS = {
-    "gran_method": ("lm", "newtontr", "newtontrdc", "newtonls", "ntr", "nls", "lmvm", "bncg",
-                    "fire"),
+    "gran_method": METHODS,
     "gran_ftol": ("real", *POSITIVE), "gran_max_it": ("int", 1, False),
     "gran_max_cuts": ("int", *NONNEG), "gran_overlap_floor": ("real", *NONNEG),
     "gran_predictor": ("affine", "secant", "none"), "gran_fallback": ("fire", "none"),

@@ -17,6 +17,9 @@ from pathlib import Path
 
 from gran_petsc.errors import UserError
 
+# equilibrium methods (gran_petsc.equilibrium.METHODS), named here for scenes and options
+METHODS = ("lm", "newtontr", "newtontrdc", "newtonls", "ntr", "nls", "lmvm", "bncg", "fire")
+
 # ---------------------------------------------------------------------------------------------
 # Value checkers: each returns the normalized value or raises ValueError("what is allowed").
 
@@ -214,9 +217,10 @@ SCHEMA: dict[str, list[tuple[str, object, object, str]]] = {
          "(1 = the published law; 0 = Hertz through the nonlocal code path)."),
     ],
     "solver": [
-        ("method", choice("newtontr", "newtontrdc", "newtonls", "ntr", "nls"), None,
-         "Equilibrium solver (PETSc option -gran_method): SNES newtontr/newtontrdc/newtonls or "
-         "TAO ntr/nls (Steihaug CG). Default: see README."),
+        ("method", choice(*METHODS), None,
+         "Equilibrium solver (PETSc option -gran_method, default lm): lm (Levenberg-Marquardt "
+         "trust region), SNES newtontr/newtontrdc/newtonls, TAO ntr/nls (Steihaug CG), "
+         "lmvm/bncg (gradient only), fire."),
         ("tolerance", positive, None, "Force balance: max |net force| on a particle / mean "
          "contact force (option -gran_ftol, default 1e-6)."),
         ("max_iterations", pos_int, None, "Newton iterations per attempt (-gran_max_it)."),

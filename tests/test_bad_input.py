@@ -7,6 +7,8 @@ from pathlib import Path
 import pytest
 from conftest import gran
 
+from gran_petsc.errors import UserError
+
 CORPUS = Path(__file__).parent / "bad_inputs"
 CASES = sorted(CORPUS.glob("*.toml"))
 
@@ -80,3 +82,15 @@ def test_bad_solver_option_fails_cleanly(tmp_path, option, value, message):
     assert len(lines) == 1 and "Traceback" not in p.stderr + p.stdout, p.stderr
     assert message in lines[0]
     assert not out.exists()
+
+
+def test_every_solver_method_is_a_scene_choice():
+    """[solver] method takes the same names as -gran_method (lm, the default, included)."""
+    from gran_petsc import equilibrium, scene
+
+    assert sorted(scene.METHODS) == sorted(equilibrium.METHODS)
+    text = ("[material]\nE = 1.0\nnu = 0.3\n[particles]\nfile = 'x.csv'\n[die]\nradius = 1.0\n"
+            "height = 1.0\nfinal_density = 0.7\n[load]\nsteps = 1\n[solver]\nmethod = 'lm'\n")
+    assert scene.parse_scene(text, "s.toml").solver["method"] == "lm"
+    with pytest.raises(UserError, match="method"):
+        scene.parse_scene(text.replace("'lm'", "'lmx'"), "s.toml")
