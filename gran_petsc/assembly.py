@@ -1,8 +1,8 @@
 """Stiffness assembly into a PETSc matrix (AIJ with block size 3, or BAIJ).
 
 The pattern comes from the candidate list, so it is fixed between neighbor-list rebuilds;
-each Newton iteration only refills values (zeroEntries + setValuesCSR).  Rows are this rank's
-owned particles; columns are PETSc block indices, so no values go off-process.
+each Newton iteration only refills values (zeroEntries + setValues[Blocked]CSR).  Rows are
+this rank's owned particles; columns are PETSc block indices, so no values go off-process.
 
 Pair block (paper Algorithm 2, physics.md):  K_aa = dP n n - (P/d)(I - n n),  K_ab = -K_aa.
 Wall block:  K = dP n n + P curv (I - n n - a a)  (curv = 1/r_perp inside a cylinder, 0 plane).
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 from petsc4py import PETSc
+from scipy import sparse
 
 EYE = np.eye(3)
 
@@ -57,13 +58,34 @@ class Stiffness:
         bcol = ukeys % n_total
         bptr = np.concatenate([[0], np.cumsum(np.bincount(brow, minlength=no))])
         npair, nwall = len(ia) + len(ib), len(c.wp)
-        self.pos = inv[:2 * npair + nwall]
-        self.src = np.concatenate([ia, ia, ib, ib, c.m + np.arange(nwall)])
-        self.sign = np.concatenate([np.ones(len(ia)), -np.ones(len(ia)),
-                                    np.ones(len(ib)), -np.ones(len(ib)), np.ones(nwall)])
+        pos = inv[:2 * npair + nwall]
+        src = np.concatenate([ia, ia, ib, ib, c.m + np.arange(nwall)])
+        sign = np.concatenate([np.ones(len(ia)), -np.ones(len(ia)),
+                               np.ones(len(ib)), -np.ones(len(ib)), np.ones(nwall)])
+        # block k of K = sum of +-(source block) over the contacts that touch it: one sparse
+        # product per assembly instead of a gather and nine bincounts
+        self.scatter = sparse.csr_matrix((sign, (pos, src)),
+                                         shape=(self.n_blocks, c.m + nwall))
         self.diag_pos = inv[2 * npair + nwall:]
-        # Scalar CSR (row-oriented 3x3 blocks): block j of block row i with q = j - ptr[i]
-        # holds V[j,k,l] at 9 ptr[i] + 3 k nb_i + 3 q + l.
+        if mat_type != "baij":
+            self._scalar_csr(bptr, brow, bcol)
+        self.bptr = bptr.astype(PETSc.IntType)
+        self.bcols = bcol.astype(PETSc.IntType)
+        self.mat_type = mat_type
+        size = ((3 * no, 3 * n_total), (3 * no, 3 * n_total))
+        if mat_type == "baij":
+            self.mat = PETSc.Mat().createBAIJ(size, 3, csr=(self.bptr, self.bcols), comm=comm)
+        else:
+            self.mat = PETSc.Mat().createAIJ(size, bsize=3, csr=(self.sptr, self.scols),
+                                             comm=comm)
+        self.mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        self.contacts = contacts
+
+    def _scalar_csr(self, bptr, brow, bcol):
+        """AIJ only: the scalar CSR of the block pattern and the permutation of the block
+        values into it (BAIJ takes the blocks as they are)."""
+        # block j of block row i with q = j - ptr[i] holds V[j,k,l] at 9 ptr[i] + 3 k nb_i
+        # + 3 q + l (row-oriented 3x3 blocks)
         nb = np.diff(bptr)
         q = np.arange(self.n_blocks) - bptr[brow]
         k = np.arange(3)[None, :, None]
@@ -77,28 +99,13 @@ class Stiffness:
         scols = np.empty(9 * self.n_blocks, np.int64)
         scols[dest.ravel()] = (3 * bcol[:, None, None] + np.zeros((1, 3, 1), int) + l_).ravel()
         self.scols = scols.astype(PETSc.IntType)
-        self.bptr = bptr.astype(PETSc.IntType)
-        self.bcols = bcol.astype(PETSc.IntType)
-        self.mat_type = mat_type
-        size = ((3 * no, 3 * n_total), (3 * no, 3 * n_total))
-        if mat_type == "baij":
-            self.mat = PETSc.Mat().createBAIJ(size, 3, csr=(self.bptr, self.bcols), comm=comm)
-        else:
-            self.mat = PETSc.Mat().createAIJ(size, bsize=3, csr=(self.sptr, self.scols),
-                                             comm=comm)
-        self.mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-        self.contacts = contacts
 
     def blocks(self, s, rattler_k=0.0, shift=0.0, geometric=None):
         """Block values [n_blocks, 3, 3] of K at contact state s."""
         c = self.contacts
         geometric = self.geometric if geometric is None else geometric
         src = np.concatenate([pair_blocks(s, geometric), wall_blocks(s)])
-        contrib = (src[self.src] * self.sign[:, None, None]).reshape(-1, 9)
-        V = np.empty((self.n_blocks, 9))
-        for j in range(9):
-            V[:, j] = np.bincount(self.pos, contrib[:, j], minlength=self.n_blocks)
-        V = V.reshape(-1, 3, 3)
+        V = np.asarray(self.scatter @ src.reshape(-1, 9)).reshape(-1, 3, 3)
         # Rattlers, and directions no contact resists (a particle loaded only along z has
         # zero x, y rows), get the mean contact stiffness on the diagonal: their net force
         # is zero there, so this only keeps factorizations and preconditioners defined.

@@ -7,7 +7,7 @@ Methods (option -gran_method):
   ntr, nls    TAO Newton trust region / line search on the energy U, Steihaug CG (stcg)
   lmvm, bncg  TAO quasi-Newton / nonlinear CG on U (no Hessian; for unjammed beds)
   lm          Levenberg-Marquardt trust region on U with Marquardt scaling: steps solve
-              (K + lambda diag K) s = -g by KSP (CG); lambda adapts to the energy
+              (K + lambda diag K) s = -g by KSP (CG + pbjacobi); lambda adapts to the energy
               reduction ratio (Nielsen's rule).  Scale-invariant, so rattler-like particles
               with tiny stiffness do not shrink the steps of the rest.
   fire        FIRE 2.0 damped dynamics (Guenole et al. 2020), masses = contact stiffness
@@ -37,7 +37,10 @@ METHODS = {
     "nls": ("tao", {"tao_type": "nls", "tao_nls_ksp_type": "stcg", "tao_nls_pc_type": "jacobi"}),
     "lmvm": ("tao", {"tao_type": "lmvm"}),
     "bncg": ("tao", {"tao_type": "bncg", "tao_ls_type": "armijo"}),
-    "lm": ("lm", {"ksp_type": "cg", "pc_type": "jacobi"}),
+    # point-block Jacobi (each particle's 3x3 diagonal block inverted): fewer CG iterations
+    # than Jacobi and, unlike SOR (local sweeps), the same preconditioner on any rank count,
+    # so np 1 and np 2 take the same path (bench/matrix_pc.py)
+    "lm": ("lm", {"ksp_type": "cg", "pc_type": "pbjacobi"}),
     "fire": ("fire", {}),
 }
 NEEDS_HESSIAN = {"newtontr", "newtontrdc", "newtonls", "ntr", "nls", "lm"}

@@ -42,7 +42,9 @@ GRAN_OPTIONS = {
     "gran_stiffness": ("auto", "K of the Newton model: exact (paper's K, indefinite under "
                        "compression), spd (drops the negative geometric term), auto (spd "
                        "until the force residual < 1e-2, then exact)"),
-    "gran_mat_type": ("aij", "stiffness matrix: aij (block size 3) or baij"),
+    "gran_mat_type": ("auto", "stiffness matrix: baij (3x3 blocks: 3-4x faster to fill, "
+                      "faster products), aij (block size 3; GAMG and hypre need it), or auto "
+                      "(baij unless a -*pc_type asks for a preconditioner BAIJ lacks)"),
     "gran_monitor": (None, "print the force-balance residual at every Newton iteration"),
     "gran_lm_lambda0": ("1e-3", "lm: initial damping lambda"),
     "gran_lm_lambda_min": ("1e-12", "lm: smallest damping"),
@@ -72,7 +74,7 @@ CHECKS = {
     "gran_fallback_nonlocal": ("coupled", "frozen"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"), "gran_skin": ("real", *POSITIVE),
     "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),
-    "gran_mat_type": ("aij", "baij"), "gran_monitor": "bool",
+    "gran_mat_type": ("auto", "aij", "baij"), "gran_monitor": "bool",
     "gran_lm_lambda0": ("real", *POSITIVE), "gran_lm_lambda_min": ("real", *POSITIVE),
     "gran_lm_merit": ("energy", "residual"), "gran_lm_debug": "bool",
     "gran_nl_max_outer": ("int", 1, False), "gran_nl_max_it": ("int", 1, False),
@@ -121,6 +123,21 @@ def validate() -> None:
         why = _check(name, value)
         if why:
             raise UserError(f"-{name} {value!r}: {why}")
+
+
+# preconditioners PETSc 3.18 runs on BAIJ (checked: gamg and eisenstat refuse it)
+BAIJ_PCS = {"none", "jacobi", "pbjacobi", "sor", "bjacobi", "asm", "ilu", "icc", "lu",
+            "cholesky"}
+
+
+def matrix_type() -> str:
+    """-gran_mat_type, with auto resolved against every *pc_type option then in effect
+    (-pc_type, -sub_pc_type, -tao_ntr_pc_type, -gran_nl_x_pc_type, ...)."""
+    kind = get_str("gran_mat_type")
+    if kind != "auto":
+        return kind
+    pcs = {str(v) for k, v in PETSc.Options().getAll().items() if k.endswith("pc_type")}
+    return "baij" if pcs <= BAIJ_PCS else "aij"
 
 
 SCENE_TO_OPTION = {"method": "gran_method", "tolerance": "gran_ftol",

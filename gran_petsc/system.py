@@ -14,6 +14,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from gran_petsc import neighbors
+from gran_petsc import options as gopt
 from gran_petsc.assembly import Stiffness
 from gran_petsc.contacts import Contacts, ContactState
 from gran_petsc.laws import get_law, hertz_constant
@@ -52,7 +53,7 @@ class Evaluation:
 
 
 class ParticleSystem:
-    def __init__(self, comm, bed, materials, walls, law="hertz", skin=0.2, mat_type="aij",
+    def __init__(self, comm, bed, materials, walls, law="hertz", skin=0.2, mat_type="auto",
                  overlap_floor=1e-9, stiffness="auto"):
         self.stiffness = stiffness
         self.comm = comm
@@ -74,7 +75,7 @@ class ParticleSystem:
         self.X.setArray(bed.x[part.owned_gid].ravel())
         self.nonlocal_model = None   # set by the nonlocal formulation
         self.nl_frozen = False       # evaluate with gamma_NL held (inner x-problems)
-        self.halo = self.contacts = self.K = None
+        self.halo = self.contacts = self._K = None
         self._cache = []
 
     # layout ---------------------------------------------------------------------------
@@ -94,8 +95,9 @@ class ParticleSystem:
         EV_DETECT.begin()
         if self.halo is not None:
             self.halo.destroy()
-        if self.K is not None:
-            self.K.destroy()
+        if self._K is not None:
+            self._K.destroy()
+            self._K = None
         width = 2.0 * float(self.r.max()) + self.margin
         self.halo = Halo(self.part, self.x_owned(), width)
         x = self.halo.gather(self.X)
@@ -103,12 +105,21 @@ class ParticleSystem:
         nl = neighbors.build(x, rl, self.halo.petsc, self.n_owned, self.walls, self.margin)
         self.contacts = Contacts(nl, rl, self.species[self.halo.petsc], self.materials,
                                  self.n_owned, self.law)
-        self.K = Stiffness(self.contacts, self.halo.petsc, self.part.start, self.part.n_total,
-                           self.comm, self.mat_type)
         self._cache = []
         if self.nonlocal_model is not None:
             self.nonlocal_model.rebuild(self)
         EV_DETECT.end()
+
+    @property
+    def K(self) -> Stiffness:
+        """The stiffness matrix on the current candidate list, built on first use after a
+        rebuild: FIRE (jamming, fallback) rebuilds often and never needs it."""
+        if self._K is None:
+            # auto is resolved here, once the solvers have set their preconditioner defaults
+            mat_type = gopt.matrix_type() if self.mat_type == "auto" else self.mat_type
+            self._K = Stiffness(self.contacts, self.halo.petsc, self.part.start,
+                                self.part.n_total, self.comm, mat_type)
+        return self._K
 
     # evaluation -------------------------------------------------------------------------
     def evaluate(self, X=None, frozen=None) -> Evaluation:

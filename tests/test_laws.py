@@ -97,6 +97,48 @@ def test_stiffness_matches_finite_differences(mat_type):
     assert err < 1e-6 * np.abs(Kd).max()
 
 
+@pytest.mark.parametrize("opts, expected", [
+    ({}, "baij"), ({"pc_type": "sor"}, "baij"), ({"pc_type": "gamg"}, "aij"),
+    ({"pc_type": "bjacobi", "sub_pc_type": "gamg"}, "aij"),
+    ({"gran_nl_x_pc_type": "hypre"}, "aij"), ({"gran_mat_type": "aij"}, "aij"),
+    ({"gran_mat_type": "baij", "pc_type": "jacobi"}, "baij")])
+def test_matrix_type_auto_follows_the_preconditioner(opts, expected):
+    """-gran_mat_type auto: BAIJ (faster to fill and multiply) unless some -*pc_type names a
+    preconditioner PETSc 3.18 cannot run on it; the matrix then solves with that PC."""
+    from petsc4py import PETSc
+
+    from gran_petsc import options as gopt
+
+    o = PETSc.Options()
+    for k, v in opts.items():
+        o.setValue(k, v)
+    try:
+        assert gopt.matrix_type() == expected
+        bed, walls, mats = _cluster()
+        s = ParticleSystem(MPI.COMM_WORLD, bed, mats, walls, skin=2.0, stiffness="spd")
+        s.rebuild()
+        K = s.assemble(s.X, shift=0.1)
+        assert K.getType() == ("seqbaij" if expected == "baij" else "seqaij")
+        pc = opts.get("pc_type")
+        if pc in ("gamg", "sor"):
+            ksp = PETSc.KSP().create()
+            ksp.setOperators(K)
+            ksp.setType("cg")
+            ksp.getPC().setType(pc)
+            ksp.setTolerances(rtol=1e-10)
+            b, u = K.createVecs()
+            b.set(1.0)
+            ksp.solve(b, u)
+            r = b.duplicate()
+            K.mult(u, r)
+            r.axpy(-1.0, b)
+            assert ksp.getConvergedReason() > 0 and r.norm() < 1e-8 * b.norm()
+            ksp.destroy()
+    finally:
+        for k in opts:
+            o.delValue(k)
+
+
 def test_gradient_is_energy_derivative():
     bed, walls, mats = _cluster(5)
     s = ParticleSystem(MPI.COMM_WORLD, bed, mats, walls, skin=2.0)
