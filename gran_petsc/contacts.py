@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 
 from gran_petsc.laws import contact_radius, hertz_constant
 
@@ -51,6 +52,18 @@ class Contacts:
         self.owned_b = b < n_owned
         # Cross-rank pairs live on both owners: half weight each in global sums.
         self.weight = np.where(self.owned_a & self.owned_b, 1.0, 0.5)
+        self.rsum = r_local[a] + r_local[b]
+        n_walls = int(self.ww.max()) + 1 if len(self.ww) else 0
+        self._wall_sel = [np.flatnonzero(self.ww == w) for w in range(n_walls)]
+        # owned particle <- its contacts (pairs 0..m-1, walls m..): -1 for the a end and for
+        # walls, +1 for the b end; one sparse product scatters forces (and |.| stiffnesses)
+        m, k = len(a), len(p)
+        ia, ib = np.flatnonzero(self.owned_a), np.flatnonzero(self.owned_b)
+        rows = np.concatenate([b[ib], a[ia], p])
+        cols = np.concatenate([ib, ia, m + np.arange(k)])
+        vals = np.concatenate([np.ones(len(ib)), -np.ones(len(ia)), -np.ones(k)])
+        self._scatter = sparse.csr_matrix((vals, (rows, cols)), shape=(n_owned, m + k))
+        self._scatter_abs = abs(self._scatter)
 
     @property
     def m(self):
@@ -61,11 +74,10 @@ class Contacts:
         dx = x[self.a] - x[self.b]
         d = np.sqrt(np.einsum("ij,ij->i", dx, dx))
         n = dx / d[:, None]
-        gamma = self.r[self.a] + self.r[self.b] - d
+        gamma = self.rsum - d
         k = len(self.wp)
         nw, gw, cw, aw = np.empty((k, 3)), np.empty(k), np.empty(k), np.empty((k, 3))
-        for w, wall in enumerate(walls):
-            sel = np.flatnonzero(self.ww == w)
+        for wall, sel in zip(walls, self._wall_sel):
             if len(sel):
                 p = self.wp[sel]
                 gw[sel], nw[sel], cw[sel] = wall.contact(x[p], self.r[p])
@@ -86,24 +98,13 @@ class Contacts:
     # scatter ----------------------------------------------------------------------------
     def gradient(self, s: ContactState) -> np.ndarray:
         """Energy gradient (= minus net contact force) on owned particles [n_owned, 3]."""
-        no = self.n_owned
-        g = np.zeros((no, 3))
-        fa = s.P[:, None] * s.n
-        fw = s.Pw[:, None] * s.nw
-        oa, ob = self.owned_a, self.owned_b
-        for c in range(3):
-            g[:, c] = (np.bincount(self.b[ob], fa[ob, c], minlength=no)[:no]
-                       - np.bincount(self.a[oa], fa[oa, c], minlength=no)[:no]
-                       - np.bincount(self.wp, fw[:, c], minlength=no)[:no])
-        return g
+        f = np.concatenate([s.P[:, None] * s.n, s.Pw[:, None] * s.nw])
+        return np.asarray(self._scatter @ f)
 
     def particle_stiffness(self, s: ContactState) -> np.ndarray:
         """Sum of normal contact stiffnesses dP on each owned particle [n_owned] (the trace of
         its diagonal block of K without the geometric term, over 1)."""
-        no = self.n_owned
-        return (np.bincount(self.a, s.dP, minlength=no)[:no]
-                + np.bincount(self.b, s.dP, minlength=no)[:no]
-                + np.bincount(self.wp, s.dPw, minlength=no)[:no])
+        return self._scatter_abs @ np.concatenate([s.dP, s.dPw])
 
     def energy(self, s: ContactState) -> float:
         """This rank's share of U = sum 2/5 P delta (frozen gamma_NL)."""
@@ -113,9 +114,9 @@ class Contacts:
 
     def force_sums(self, s: ContactState):
         """This rank's (sum of P, number of force-carrying contacts), pairs counted once."""
-        act, actw = s.P > 0, s.Pw > 0
-        return (float(np.dot(self.weight[act], s.P[act]) + s.Pw[actw].sum()),
-                float(self.weight[act].sum() + actw.sum()))
+        # P = 0 off contact, so the sums need no masks
+        return (float(np.dot(self.weight, s.P) + s.Pw.sum()),
+                float(np.dot(self.weight, s.P > 0) + np.count_nonzero(s.Pw > 0)))
 
     def wall_forces(self, s: ContactState, n_walls: int) -> np.ndarray:
         """Force the particles exert on each wall [n_walls, 3] (this rank's share)."""
