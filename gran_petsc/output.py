@@ -429,37 +429,30 @@ def _gather_cat(comm, v):
     return v[:0]
 
 
-def read_checkpoint(out: Path):
-    """The last complete state of a run, or None: attrs and positions in bed order."""
+def _read_complete(path: Path, names, hint):
+    """attrs and the named datasets of a complete file, or None when there is none."""
     h5py = _h5()
-    path = Path(out) / "checkpoint.h5"
     if not path.exists():
         return None
     try:
         with h5py.File(path, "r") as f:
             if not f.attrs.get("complete"):
                 return None
-            attrs = dict(f.attrs)
-            x = f["particles/x"][...]
-    except OSError as e:
-        raise UserError(f"--resume: {path} is unreadable ({e}); start again without --resume")
-    return attrs, x
+            return (dict(f.attrs), *(f[k][...] for k in names))
+    except (OSError, KeyError) as e:
+        raise UserError(f"--resume: {path} is unreadable ({e}); {hint}") from None
+
+
+def read_checkpoint(out: Path):
+    """The last complete state of a run, or None: attrs and positions in bed order."""
+    return _read_complete(Path(out) / "checkpoint.h5", ["particles/x"],
+                          "start again without --resume")
 
 
 def read_jam_state(out: Path):
     """An interrupted jamming's last state: (attrs, x, x_loose) in bed order, or None."""
-    h5py = _h5()
-    path = Path(out) / "jamming.h5"
-    if not path.exists():
-        return None
-    try:
-        with h5py.File(path, "r") as f:
-            if not f.attrs.get("complete"):
-                return None
-            return dict(f.attrs), f["particles/x"][...], f["particles/x_loose"][...]
-    except (OSError, KeyError) as e:
-        raise UserError(f"--resume: {path} is unreadable ({e}); delete it to jam the bed "
-                        "again from the start")
+    return _read_complete(Path(out) / "jamming.h5", ["particles/x", "particles/x_loose"],
+                          "delete it to jam the bed again from the start")
 
 
 def read_initial_positions(out: Path):

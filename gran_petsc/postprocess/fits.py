@@ -177,6 +177,22 @@ def _clean(*arrays):
     return [v[ok] for v in a]
 
 
+def _offset_power_grid(d, y, exponents, positive=True):
+    """Best (rss, c0, c1, e) of y = c0 + c1 d^e over the exponent grid, c0 and c1 by linear
+    least squares (variable projection: the start of the nonlinear fits); with positive,
+    only c1 > 0.  None if no exponent qualifies."""
+    best = None
+    ones = np.ones(len(d))
+    for e in exponents:
+        A = np.column_stack([ones, d ** e])
+        coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+        r = y - A @ coef
+        s = r @ r
+        if (coef[1] > 0 or not positive) and (best is None or s < best[0]):
+            best = (s, coef[0], coef[1], e)
+    return best
+
+
 # ---------------------------------------------------------------------------------------------
 # Eq. 3: Z - Zc = Z0 (rho - rhoc)^theta
 
@@ -209,15 +225,10 @@ def fit_eq3(rho, z, rho_c_min=RHO_C_MIN, rho_c=None):
     span = rmin - lo_rc
     offs = np.geomspace(1e-4 * max(span, 1e-3), span, 40)
     best = None
-    for th in np.linspace(0.1, 2.5, 49):
-        for off in offs:
-            x = (rho - (rmin - off)) ** th
-            A = np.column_stack([np.ones(n), x])
-            coef, *_ = np.linalg.lstsq(A, z, rcond=None)
-            r = z - A @ coef
-            s = r @ r
-            if coef[1] > 0 and (best is None or s < best[0]):
-                best = (s, rmin - off, coef[0], coef[1], th)
+    for off in offs:
+        b = _offset_power_grid(rho - (rmin - off), z, np.linspace(0.1, 2.5, 49))
+        if b is not None and (best is None or b[0] < best[0]):
+            best = (b[0], rmin - off, *b[1:])
     if best is None:
         return _na("Eq. 3", names, n, "n/a (Z does not increase with rho)")
     p0 = best[1:]
@@ -240,14 +251,7 @@ def _fit_eq3_fixed(rho, z, rho_c):
     n = len(rho)
     if n < len(names) + 1 or np.ptp(rho) <= 0:
         return _na("Eq. 3", names, n, fixed=fixed)
-    d = rho - rho_c
-    best = None
-    for th in np.linspace(0.05, 3.0, 120):
-        A = np.column_stack([np.ones(n), d ** th])
-        coef, *_ = np.linalg.lstsq(A, z, rcond=None)
-        r = z - A @ coef
-        if coef[1] > 0 and (best is None or r @ r < best[0]):
-            best = (r @ r, coef[0], coef[1], th)
+    best = _offset_power_grid(rho - rho_c, z, np.linspace(0.05, 3.0, 120))
     if best is None:
         return _na("Eq. 3", names, n, "n/a (Z does not increase with rho)", fixed)
 
@@ -280,14 +284,7 @@ def fit_eq5(z, nbar, z_c):
     n = len(z)
     if n < len(names) + 1 or np.ptp(z) <= 0:
         return _na("Eq. 5", names, n, fixed={"Z_c": z_c})
-    dz = z - z_c
-    best = None
-    for e in np.linspace(0.1, 4.0, 79):
-        A = np.column_stack([np.ones(n), dz ** e])
-        coef, *_ = np.linalg.lstsq(A, nbar, rcond=None)
-        r = nbar - A @ coef
-        if best is None or r @ r < best[0]:
-            best = (r @ r, coef[0], coef[1], e)
+    best = _offset_power_grid(z - z_c, nbar, np.linspace(0.1, 4.0, 79), positive=False)
 
     def f(x, a, b, c):
         return eq5(x, a, b, c, z_c)
