@@ -21,9 +21,9 @@ and small deformations lead to a jammed configuration"):
 During the approach the force-balance tolerance is 1e-4 (the intermediate states are not
 results); only the jammed state is held to -gran_ftol.
 
-Before each punch step the approach's state (gap, increment, pressure, positions) goes to
-``checkpoint`` (the run's jamming.h5); ``start`` is such a state, read back by --resume: at
-40,000 spheres the jamming alone takes hours, so a killed run goes on from there.
+Before each punch step and each push the state (gap, increment, pressure, positions, pushes
+done) goes to ``checkpoint`` (the run's jamming.h5); ``start`` is such a state, read back by
+--resume: at 40,000 spheres the jamming alone takes hours, so a killed run goes on from there.
 """
 
 from __future__ import annotations
@@ -88,17 +88,18 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
         if not res.converged:
             saved.copy(system.X)
             full = Equilibrium(system, method="fire")
-            full.ftol, full.max_it = final_solver.ftol, 60000
+            full.ftol, full.max_it = final_solver.ftol, 3 * fire.max_it
             relax(height, full)
             res, p = relax(height, final_solver)
         return res, p
 
-    def solve_jammed(height, critical):
+    def solve_jammed(height, critical, pushed=0):
         """polish(); a critical jammed state that does not converge goes R/4 further
-        (affine from the unconverged state), where the network is stiffer."""
+        (affine from the unconverged state), where the network is stiffer.  Each push is
+        checkpointed; pushed > 0 resumes after that many pushes (X is the pushed state)."""
         nonlocal k
         res, p = polish(height)
-        for _ in range(MAX_PUSH if critical else 0):
+        for i in range(pushed, MAX_PUSH if critical else 0):
             if res.converged:
                 break
             status(k, height, p, res, f"jammed state not converged ({res.reason}); one more "
@@ -109,6 +110,9 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
             del x
             height -= inc_max
             system.X.copy(saved)
+            if checkpoint is not None:
+                checkpoint({"height": height, "p_top": p, "increment": inc, "punch_step": k,
+                            "height_loose": h_loose, "pushes": i + 1}, system.X, x_loose)
             res, p = polish(height)
         if not res.converged:
             raise SolverFailure(f"the jammed state (rho {die.density(solid_volume, height):.4f}) "
@@ -120,7 +124,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
             f"its {res.iterations}  {note}")
 
     x_loose = system.X.duplicate()   # last unloaded state (at gap h_loose)
-    k = 0
+    k, pushed, h_loose = 0, 0, h
     try:
         if start is None:
             res, p = relax(h)
@@ -131,14 +135,16 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
             h, p, inc, k, h_loose = (float(st["height"]), float(st["p_top"]),
                                      float(st["increment"]), int(st["punch_step"]),
                                      float(st["height_loose"]))
+            pushed = int(st.get("pushes", 0))   # > 0: stopped in solve_jammed's pushes
             system.X.setArray(x.ravel())
             x_loose.setArray(xl.ravel())
-            log(f"jam: resuming the approach after punch step {k} (rho "
+            what = f"the push {pushed} of" if pushed else "the approach after"
+            log(f"jam: resuming {what} punch step {k} (rho "
                 f"{die.density(solid_volume, h):.4f}, p_top {p:.3e} MPa)")
         system.X.copy(saved)
         while True:
-            critical = False
-            while p < p_jam:
+            critical = pushed > 0
+            while p < p_jam and not pushed:
                 if checkpoint is not None:
                     checkpoint({"height": h, "p_top": p, "increment": inc, "punch_step": k,
                                 "height_loose": h_loose}, system.X, x_loose)
@@ -204,7 +210,8 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
                 status(k, h_mid, p_m, res_m, "jammed (bisection)" if p_m >= p_jam
                        else "unloaded (bisection)")
             saved.copy(system.X)
-            h, res, p = solve_jammed(h, critical)
+            h, res, p = solve_jammed(h, critical, pushed)
+            pushed = 0
             if p >= p_jam:
                 break
             # the unrelaxed state only looked jammed: relaxed in full it carries no load

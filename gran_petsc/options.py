@@ -33,8 +33,9 @@ GRAN_OPTIONS = {
                                "(gamma_NL solved each iteration, FIRE converges to "
                                "-gran_ftol, 3x -gran_fallback_max_it iterations) or frozen "
                                "(gamma_NL fixed, to -gran_fallback_ftol)"),
-    "gran_jam_fire_max_it": ("20000", "jamming: FIRE iterations per relaxation; a relaxation "
-                             "that needs more is decided by its pressure (README, Jamming)"),
+    "gran_jam_fire_max_it": ("20000", "jamming: FIRE iterations per relaxation (3x for the "
+                             "jammed state solved in full); a relaxation that needs more is "
+                             "decided by its pressure (README, Jamming)"),
     "gran_fire_mass": ("stiffness", "FIRE masses: stiffness (each particle's contact "
                        "stiffness: FIRE preconditioned by diag K) or unit"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
@@ -72,7 +73,8 @@ CHECKS = {
     "gran_predictor": ("affine", "secant", "none"), "gran_fallback": ("fire", "none"),
     "gran_fallback_ftol": ("real", *POSITIVE), "gran_fallback_max_it": ("int", 1, False),
     "gran_fallback_nonlocal": ("coupled", "frozen"),
-    "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"), "gran_skin": ("real", *POSITIVE),
+    "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
+    "gran_skin": ("real", *POSITIVE),
     "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),
     "gran_mat_type": ("auto", "aij", "baij"), "gran_monitor": "bool",
     "gran_lm_lambda0": ("real", *POSITIVE), "gran_lm_lambda_min": ("real", *POSITIVE),

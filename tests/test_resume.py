@@ -109,3 +109,33 @@ def test_killed_jamming_resumes_where_it_stopped(tmp_path, np_):
     assert [[x[c] for c in COLS] for x in read_summary(out)] == \
         [[x[c] for c in COLS] for x in read_summary(ref)]
     assert not (out / "jamming.h5").exists()      # removed once the run completed
+
+
+def test_killed_during_the_pushes_resumes_there(tmp_path):
+    """The jammed state solved in full may not converge; the punch then pushes R/4 further,
+    each push solved in full (at 40,000 spheres ~10 min each).  Killed during the second push,
+    --resume goes on with that push, not from the last approach step.  LM held to 3
+    iterations and a tiny FIRE budget make every push of this 64-sphere bed fail, so both
+    runs end in the same clean failure after six pushes."""
+    scene = JAM_SCENE.replace("[die]", "[jamming]\npressure = 0.05\n[die]")
+    (tmp_path / "s.toml").write_text(scene)
+    opts = ["-gran_jam_fire_max_it", "100", "-gran_max_it", "3"]
+    ref = gran("run", tmp_path / "s.toml", "--out", tmp_path / "ref", *opts, check=False)
+    assert ref.returncode == 3 and "did not converge" in ref.stderr
+    pushes = [ln for ln in ref.stdout.splitlines() if "one more increment" in ln]
+    assert len(pushes) == 6
+    first = int(pushes[0].split()[1]) + 1              # punch step of the first push
+    out = tmp_path / "part"
+    env = dict(ENV, GRAN_PETSC_KILL_JAM=str(first + 1))  # killed at the second push
+    p = subprocess.run([GRAN, "run", str(tmp_path / "s.toml"), "--out", str(out), *opts],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode != 0
+    with h5py.File(out / "jamming.h5", "r") as f:
+        assert f.attrs["pushes"] == 2 and f.attrs["punch_step"] == first + 1
+    r = gran("run", tmp_path / "s.toml", "--out", out, "--resume", *opts, check=False)
+    assert r.returncode == 3
+    assert f"resuming the push 2 of punch step {first + 1}" in r.stdout
+    jam = [ln for ln in r.stdout.splitlines() if ln.startswith("jam ")]
+    # the same lines from the second push's polish on (push 1's line came before the kill)
+    assert jam == pushes[2:]
+    assert r.stderr.strip().splitlines()[-1] == ref.stderr.strip().splitlines()[-1]
