@@ -110,14 +110,18 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
             del x
             height -= inc_max
             system.X.copy(saved)
-            if checkpoint is not None:
-                checkpoint({"height": height, "p_top": p, "increment": inc, "punch_step": k,
-                            "height_loose": h_loose, "pushes": i + 1}, system.X, x_loose)
+            save(height, p, pushes=i + 1)
             res, p = polish(height)
         if not res.converged:
             raise SolverFailure(f"the jammed state (rho {die.density(solid_volume, height):.4f}) "
                                 f"did not converge to the force tolerance: {res.reason}")
         return height, res, p
+
+    def save(height, p, pushes=0):
+        """The checkpoint: enough to go on from here (the approach, or push `pushes`)."""
+        if checkpoint is not None:
+            checkpoint({"height": height, "p_top": p, "increment": inc, "punch_step": k,
+                        "height_loose": h_loose, "pushes": pushes}, system.X, x_loose)
 
     def status(k, height, p, res, note):
         log(f"jam {k:4d}  rho {die.density(solid_volume, height):.4f}  p_top {p:.3e} MPa  "
@@ -129,7 +133,6 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
         if start is None:
             res, p = relax(h)
             system.X.copy(x_loose)
-            h_loose = h
         else:
             st, x, xl = start
             h, p, inc, k, h_loose = (float(st["height"]), float(st["p_top"]),
@@ -145,9 +148,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
         while True:
             critical = pushed > 0
             while p < p_jam and not pushed:
-                if checkpoint is not None:
-                    checkpoint({"height": h, "p_top": p, "increment": inc, "punch_step": k,
-                                "height_loose": h_loose}, system.X, x_loose)
+                save(h, p)
                 k += 1
                 if k > jam_spec["max_steps"]:
                     raise SolverFailure(

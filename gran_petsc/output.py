@@ -8,9 +8,9 @@ Layout (README "Output"):
   steps/step_<k>.h5 /particles/x, /walls/{force,point}, /contacts/{i,j,force,overlap,gamma_nl,
                     radius}; attrs step, rho, complete
   checkpoint.h5     the last converged state (positions, gamma_NL), for --resume
-  jamming.h5        while the punch jams a generated bed: the approach's last decided state
-                    (punch gap, increment, positions), so --resume continues an interrupted
-                    jamming; removed when the run completes
+  jamming.h5        while the punch jams a generated bed: the state before the last punch
+                    step or push (punch gap, increment, positions, pushes done), so --resume
+                    continues an interrupted jamming; removed when the run completes
   results.xdmf      ParaView index over the step files (gran_petsc.xdmf), with side files
                     steps/step_<k>_xdmf.h5 holding derived arrays (lines, wall geometry)
 
@@ -319,7 +319,7 @@ class ResultWriter:
                            if k in ("contacts/i", "contacts/j", "contacts/gamma_nl")}, {})
 
     def write_jam_state(self, state: dict, X, X_loose):
-        """The jamming approach's state (jamming.jam's checkpoint): scalars and the
+        """jamming.jam's checkpoint (before a punch step or a push): scalars and the
         current and last unloaded positions, in bed order like checkpoint.h5."""
         part = self.system.part
         blocks = part.to_gid_blocks(np.column_stack([X.getArray().reshape(-1, 3),
