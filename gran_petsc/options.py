@@ -43,8 +43,8 @@ GRAN_OPTIONS = {
     "gran_stiffness": ("auto", "K of the Newton model: exact (paper's K, indefinite under "
                        "compression), spd (drops the negative geometric term), auto (spd "
                        "until the force residual < 1e-2, then exact)"),
-    "gran_mat_type": ("auto", "stiffness matrix: baij (3x3 blocks: 3-4x faster to fill, "
-                      "faster products), aij (block size 3; GAMG and hypre need it), or auto "
+    "gran_mat_type": ("auto", "stiffness matrix: baij (3x3 blocks: half the assembly "
+                      "time, faster products), aij (block size 3; GAMG and hypre need it), or auto "
                       "(baij unless a -*pc_type asks for a preconditioner BAIJ lacks)"),
     "gran_monitor": (None, "print the force-balance residual at every Newton iteration"),
     "gran_lm_lambda0": ("1e-3", "lm: initial damping lambda"),
