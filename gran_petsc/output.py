@@ -90,9 +90,15 @@ def _prepare(out: Path, scene, resume, overwrite) -> int:
     run_json = out / "run.json"
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a directory")
-    if resume:
-        if not run_json.exists():
+    if resume and not run_json.exists():
+        # killed before run.json (during start-up): nothing to resume, so start; a job script
+        # may then always pass --resume
+        if not _nothing_written(out):
             raise UserError(f"--resume: {out} holds no run (no run.json)")
+        for p in out.iterdir() if out.exists() else []:
+            p.rmdir() if p.is_dir() else p.unlink()
+        resume = False
+    if resume:
         meta = json.loads(run_json.read_text())
         if meta.get("scene_hash") != scene.hash:
             raise UserError(f"--resume: {out} was produced by a different scene "
@@ -126,6 +132,15 @@ def _prepare(out: Path, scene, resume, overwrite) -> int:
     run_json.write_text(json.dumps({"scene_hash": scene.hash, "version": __version__,
                                     "status": "running"}, indent=1))
     return 0
+
+
+def _nothing_written(out: Path) -> bool:
+    """Only what a start-up leaves before run.json: an empty steps/, scene.toml, *.tmp."""
+    if not out.exists():
+        return True
+    return all(p.name == "scene.toml" or p.name.endswith(".tmp")
+               or (p.name == "steps" and p.is_dir() and not any(p.iterdir()))
+               for p in out.iterdir())
 
 
 class ResultWriter:

@@ -85,6 +85,30 @@ def test_kill_before_the_first_checkpoint(tmp_path):
     assert [[r[c] for c in COLS] for r in read_summary(out)] == [[r[c] for c in COLS] for r in ref]
 
 
+def test_killed_during_start_up_resumes_as_a_fresh_run(tmp_path):
+    """Killed before run.json (what a start-up leaves: empty steps/, scene.toml, a probe):
+    --resume runs the scene from the start; a directory with anything else is refused."""
+    (tmp_path / "s.toml").write_text(SCENE.replace("steps = 12", "steps = 1"))
+    ref = tmp_path / "ref"
+    gran("run", tmp_path / "s.toml", "--out", ref, timeout=300)
+    out = tmp_path / "o"
+    (out / "steps").mkdir(parents=True)
+    (out / "scene.toml").write_text("half")
+    (out / ".write_test.tmp").write_text("ok")
+    p = gran("run", tmp_path / "s.toml", "--out", out, "--resume", timeout=300)
+    assert "starting over" in p.stdout
+    assert [[r[c] for c in COLS] for r in read_summary(out)] == \
+        [[r[c] for c in COLS] for r in read_summary(ref)]
+    p = gran("run", tmp_path / "s.toml", "--out", tmp_path / "new", "--resume", timeout=300)
+    assert [r["step"] for r in read_summary(tmp_path / "new")] == ["0", "1"]
+    other = tmp_path / "other"
+    (other / "steps").mkdir(parents=True)
+    (other / "steps" / "mine.txt").write_text("keep")
+    p = gran("run", tmp_path / "s.toml", "--out", other, "--resume", check=False)
+    assert p.returncode == 2 and "holds no run" in p.stderr
+    assert (other / "steps" / "mine.txt").read_text() == "keep"
+
+
 @pytest.mark.parametrize("np_", [1, 2])
 def test_killed_jamming_resumes_where_it_stopped(tmp_path, np_):
     """At 40,000 spheres the jamming alone takes hours: a run killed (SIGKILL) during it
