@@ -82,15 +82,22 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
 
     def polish(height):
         """The jammed state to the full tolerance: the run's method; if it fails, FIRE all the
-        way to the tolerance and the method again (as in a load step, loading.Compaction)."""
+        way to the tolerance and the method again (as in a load step, loading.Compaction).
+        Unconverged, it leaves the better of FIRE's and the method's states (a push starts
+        from it: at 40,000 spheres LM can end far above FIRE's residual)."""
         final_solver.reset()   # depends only on its start: a resumed jamming is the same
         res, p = relax(height, final_solver)
         if not res.converged:
             saved.copy(system.X)
             full = Equilibrium(system, method="fire")
             full.ftol, full.max_it = final_solver.ftol, 3 * fire.max_it
-            relax(height, full)
+            res_f, p_f = relax(height, full)
+            system.X.copy(saved)
             res, p = relax(height, final_solver)
+            if not res.converged and res_f.residual < res.residual:
+                saved.copy(system.X)
+                system.rebuild()
+                res, p = res_f, p_f
         return res, p
 
     def solve_jammed(height, critical, pushed=0):
@@ -102,8 +109,8 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
         for i in range(pushed, MAX_PUSH if critical else 0):
             if res.converged:
                 break
-            status(k, height, p, res, f"jammed state not converged ({res.reason}); one more "
-                   "increment")
+            status(k, height, p, res, f"jammed state not converged ({res.reason}, residual "
+                   f"{res.residual:.1e}); one more increment")
             k += 1
             x = system.X.getArray().reshape(-1, 3)
             x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * ((height - inc_max) / height)
@@ -123,9 +130,15 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
             checkpoint({"height": height, "p_top": p, "increment": inc, "punch_step": k,
                         "height_loose": h_loose, "pushes": pushes}, system.X, x_loose)
 
+    t_last = t0
+
     def status(k, height, p, res, note):
+        """One progress line per punch step, with the seconds since the previous line."""
+        nonlocal t_last
+        now = time.perf_counter()
         log(f"jam {k:4d}  rho {die.density(solid_volume, height):.4f}  p_top {p:.3e} MPa  "
-            f"its {res.iterations}  {note}")
+            f"its {res.iterations}  {now - t_last:.1f} s  {note}")
+        t_last = now
 
     x_loose = system.X.duplicate()   # last unloaded state (at gap h_loose)
     k, pushed, h_loose = 0, 0, h

@@ -3,6 +3,7 @@ gives the same summary as an uninterrupted run; a different scene is refused."""
 
 import os
 import random
+import re
 import signal
 import subprocess
 import time
@@ -160,6 +161,9 @@ def test_killed_during_the_pushes_resumes_there(tmp_path):
     assert r.returncode == 3
     assert f"resuming the push 2 of punch step {first + 1}" in r.stdout
     jam = [ln for ln in r.stdout.splitlines() if ln.startswith("jam ")]
-    # the same lines from the second push's polish on (push 1's line came before the kill)
-    assert jam == pushes[2:]
+    # the same lines from the second push's polish on (push 1's line came before the kill),
+    # but for the seconds each took
+    def untimed(lines):
+        return [re.sub(r"  [0-9.]+ s  ", "  ", ln) for ln in lines]
+    assert untimed(jam) == untimed(pushes[2:])
     assert r.stderr.strip().splitlines()[-1] == ref.stderr.strip().splitlines()[-1]
