@@ -80,6 +80,10 @@ def states(contact, nu, rhos, args):
 
 def cell(method, model, nu, rho, state, nsteps, args):
     bed, h, rho_k = state
+    if rho_k + STEPS[nsteps] > 1.0:   # the CLI refuses final_density > 1
+        return {"model": model, "method": method, "nu": nu, "rho_bin": rho, "rho_start": rho_k,
+                "d_rho": STEPS[nsteps], "steps_per_compaction": nsteps, "status": "no state",
+                "raw_status": "no state", "reason": "the step would end above rho = 1"}
     tag = f"{model}_{method}_nu{nu}_rho{rho}_s{nsteps}"
     wd = WD / tag
     sc = common.write_scene(wd / "scene.toml", bed_file=bed, die_radius=1.0, height=h,
