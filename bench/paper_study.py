@@ -109,7 +109,10 @@ def main(argv=None):
     if (run_dir / "summary.csv").exists():
         shutil.copy(run_dir / "summary.csv", out / "summary.csv")
     status = {0: "finished", 124: "budget reached (resume with the same command)",
-              3: "solver stopped (see run.log)"}.get(p.returncode, f"exit {p.returncode}")
+              3: "solver stopped (see run.log)",
+              130: "interrupted (resume with the same command)"}.get(
+        p.returncode, f"killed by signal {-p.returncode}" if p.returncode < 0
+        else f"exit {p.returncode}")
     last = rows[-1] if rows else {}
     row = {"tag": tag, "n": args.n, "model": args.model, "nu": args.nu, "np": args.np_,
            "resumed": int(resume), "rc": p.returncode, "status": status,
