@@ -38,10 +38,10 @@ sys.path.insert(0, str(HERE))
 import common  # noqa: E402
 from gran_petsc import observables  # noqa: E402
 from gran_petsc import options as gopt  # noqa: E402
-from gran_petsc.app import load_bed, make_die, make_walls, scene_from_arg  # noqa: E402
+from gran_petsc.app import (load_bed, make_die, make_system, make_walls,  # noqa: E402
+                            scene_from_arg)
 from gran_petsc.equilibrium import Equilibrium  # noqa: E402
 from gran_petsc.parallel import log  # noqa: E402
-from gran_petsc.system import ParticleSystem  # noqa: E402
 from gran_petsc.walls import Die  # noqa: E402
 
 RUN = common.WORK / "paper_study" / "n40000_hertz_nu0.35"
@@ -71,10 +71,7 @@ def main():
     x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * (h / h0)
     die = Die(die.radius, die.center, die.bottom, h)
     walls, _, _ = make_walls(scene, die)
-    system = ParticleSystem(comm, bed, scene.materials, walls, skin=gopt.get_real("gran_skin"),
-                            mat_type=gopt.matrix_type(),
-                            overlap_floor=gopt.get_real("gran_overlap_floor"),
-                            stiffness=gopt.get_str("gran_stiffness"))
+    system = make_system(scene, bed, walls, comm)
     system.X.setArray(x[system.part.owned_gid].ravel())
     system.rebuild()
     rows = []

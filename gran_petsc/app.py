@@ -115,12 +115,22 @@ def build_path(scene, bed, walls, disp, die):
     return path
 
 
+def make_system(scene, bed, walls, comm):
+    """The scene's particles and walls with the -gran_ options then in effect (skin, matrix
+    type, overlap floor, stiffness; values checked by gopt.validate())."""
+    from gran_petsc.system import ParticleSystem
+
+    return ParticleSystem(comm, bed, scene.materials, walls, skin=gopt.get_real("gran_skin"),
+                          mat_type=gopt.get_str("gran_mat_type"),
+                          overlap_floor=gopt.get_real("gran_overlap_floor"),
+                          stiffness=gopt.get_str("gran_stiffness"))
+
+
 def run(scene_arg, out, resume=False, overwrite=False):
     """Run a scene; returns the summary rows (all ranks)."""
     from gran_petsc.equilibrium import Equilibrium
     from gran_petsc.loading import Compaction
     from gran_petsc.output import ResultWriter, prepare_dir
-    from gran_petsc.system import ParticleSystem
 
     comm = MPI.COMM_WORLD
     scene = scene_from_arg(scene_arg)
@@ -134,11 +144,7 @@ def run(scene_arg, out, resume=False, overwrite=False):
     check_geometry(bed, walls, scene.particles["max_overlap"])
     build_path(scene, bed, walls, disp, die)   # validates final_density before any work
     first = prepare_dir(out, scene, comm, resume=resume, overwrite=overwrite)
-    mat_type = gopt.get_str("gran_mat_type")   # values checked by gopt.validate()
-    system = ParticleSystem(comm, bed, scene.materials, walls, skin=gopt.get_real("gran_skin"),
-                            mat_type=mat_type,
-                            overlap_floor=gopt.get_real("gran_overlap_floor"),
-                            stiffness=gopt.get_str("gran_stiffness"))
+    system = make_system(scene, bed, walls, comm)
     if scene.model["contact"] != "hertz":
         from gran_petsc.nonlocal_model import attach
 
@@ -250,12 +256,9 @@ def make_bed(scene_arg, out, jam=False, overwrite=False):
     if jam:
         from gran_petsc.equilibrium import Equilibrium
         from gran_petsc.jamming import jam as run_jam
-        from gran_petsc.system import ParticleSystem
 
         walls, _, _ = make_walls(scene, die)
-        system = ParticleSystem(comm, bed, scene.materials, walls,
-                                skin=gopt.get_real("gran_skin"),
-                                stiffness=gopt.get_str("gran_stiffness"))
+        system = make_system(scene, bed, walls, comm)
         res = run_jam(system, Equilibrium(system), die, scene.jamming, bed.solid_volume())
         x = system.part.allgather_owned(system.x_owned())[system.part.petsc_of_gid]
         bed = Bed(x=x, r=bed.r, species=bed.species)
