@@ -13,8 +13,8 @@ bottom 0, height 2.100134408602151, E 7000, nu 0.35, max_overlap 0.5.
   --size 5000:   a deposited 5,000 bed (die 2.5 mm) equilibrated at rho 0.65 (as in
                  core_bench.py) -> 0.66 in 3 steps.
 Each configuration is one `gran-petsc run` with PETSc options on the command line (np 1 by
-default, `timeout` per run).  The reference is the same window at -gran_ftol 1e-10 (lm,
-CG + Jacobi; nonlocal: also nonlocal_tol 1e-12).  Errors at the last step: relative error of
+default, `timeout` per run).  The reference is the same window at -gran_ftol 1e-10 (lm with
+its default linear solver; nonlocal: also nonlocal_tol 1e-12).  Errors at the last step: relative error of
 the punch pressure p_top, absolute error of Z (bulk), KS distance and L1 histogram distance
 of the particle-particle f-bar distributions (results.h5 contacts/fbar).  Time = sum of the
 per-step `seconds` in summary.csv (solver time; process start-up not included; wall_s also
@@ -53,7 +53,8 @@ def configs(model, quick):
                 if quick and m == "fire" and f != "1e-4":
                     continue
                 out.append((f"{m} ftol {f}", ["-gran_method", m, "-gran_ftol", f], {}))
-        pcs = [("bjacobi+icc", ["-pc_type", "bjacobi", "-sub_pc_type", "icc"]),
+        pcs = [("jacobi", ["-pc_type", "jacobi"]),
+               ("bjacobi+icc", ["-pc_type", "bjacobi", "-sub_pc_type", "icc"]),
                ("gamg", ["-pc_type", "gamg"])]
         for m in (["lm"] if quick else ["lm", "newtontr", "newtonls"]):
             for pname, popts in pcs:
@@ -245,7 +246,7 @@ def main():
                                     "the last step; err_z_abs = |Z - Z_ref|; err_fbar_ks = "
                                     "two-sample KS statistic of pp f-bar; err_fbar_hist_l1 = "
                                     "L1 distance of f-bar densities (61 bins)",
-                                    "reference": "lm, CG+Jacobi, -gran_ftol 1e-10 "
+                                    "reference": "lm, default KSP/PC, -gran_ftol 1e-10 "
                                     "(nonlocal: nonlocal_tol 1e-12)"})
     print(f"[acc] wrote {OUT}")
 
