@@ -105,8 +105,6 @@ def _prepare(out: Path, scene, resume, overwrite) -> int:
                             f"(hash {meta.get('scene_hash')} != {scene.hash}); "
                             "use the original scene or a new --out")
         return -1  # decided by the caller from the checkpoint
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: exists and is not a directory")
     if out.exists() and any(out.iterdir()):
         ours = [p for p in out.iterdir() if p.name in OUR_FILES]
         if not overwrite:
