@@ -86,9 +86,10 @@ def cell(method, model, nu, rho, state, nsteps, args):
                 "raw_status": "no state", "reason": "the step would end above rho = 1"}
     tag = f"{model}_{method}_nu{nu}_rho{rho}_s{nsteps}"
     wd = WD / tag
+    # the states are solver output, not user beds: nonlocal ones overlap past R/2 at rho 0.95
     sc = common.write_scene(wd / "scene.toml", bed_file=bed, die_radius=1.0, height=h,
                             final_density=rho_k + STEPS[nsteps], steps=1, nu=nu, contact=model,
-                            contacts=False)
+                            contacts=False, max_overlap=1.0)
     if method == "default":
         petsc = []
     elif method in ("picard", "anderson"):
@@ -200,7 +201,7 @@ def main():
     ap.add_argument("--timeout", type=int, default=120, help="per cell (s)")
     ap.add_argument("--path-timeout", type=int, default=1500)
     ap.add_argument("--merge", action="store_true",
-                    help="keep the cells of other methods already in cells.csv")
+                    help="keep the cells of other methods, nu or rho bins already in cells.csv")
     args = ap.parse_args()
     q = args.quick
     methods = (args.methods if args.methods is not None else
@@ -221,11 +222,13 @@ def main():
     OUT.mkdir(parents=True, exist_ok=True)
     rows = []
     if args.merge and (OUT / "cells.csv").exists():
-        # keep the cells of (model, method) pairs not run now
-        run_now = {("hertz", m) for m in methods.split(",") if m} | \
-            {("nonlocal", m) for m in (nl_methods.split(",") if nl_methods else [])}
-        kept = [_typed(r) for r in common.read_csv_rows(OUT / "cells.csv")
-                if (r.get("model"), r.get("method")) not in run_now]
+        # keep the cells of (model, method, nu, rho bin) not run now
+        run_now = {("hertz", m, nu, rho) for m in methods.split(",") if m for nu in nus
+                   for rho in rhos} | \
+            {("nonlocal", m, nu, rho) for m in (nl_methods.split(",") if nl_methods else [])
+             for nu in nl_nus for rho in nl_rhos}
+        kept = [r for r in map(_typed, common.read_csv_rows(OUT / "cells.csv"))
+                if (r.get("model"), r.get("method"), r["nu"], r["rho_bin"]) not in run_now]
     else:
         kept = []
 
