@@ -4,6 +4,7 @@
     .venv/bin/python bench/accuracy_speed.py --quick       # low window, ~12 configurations
     .venv/bin/python bench/accuracy_speed.py               # low + high windows, all configs
     .venv/bin/python bench/accuracy_speed.py --size 5000   # a 5,000 bed (see below)
+    .venv/bin/python bench/accuracy_speed.py --models nonlocal --windows high --merge
 
 Scene (default): the committed jammed 500 bed tests/data/bed_jammed_500.csv, die radius 1.0,
 bottom 0, height 2.100134408602151, E 7000, nu 0.35, max_overlap 0.5.
@@ -85,10 +86,10 @@ def windows(args):
                  info["rho"] + 0.01, 3)]
     w = [("low", common.BED500, 1.0, common.BED500_HEIGHT, 0.62, 0.63 if args.quick else 0.64,
           3 if args.quick else 6)]
-    if not args.quick:
+    if not args.quick and "high" in args.windows:
         bed, h, rho = common.state500(0.84)
         w.append(("high", bed, 1.0, h, rho, rho + 0.01, 3))
-    return w
+    return [x for x in w if x[0] in args.windows]
 
 
 def run_one(win, model, name, petsc, extra, args):
@@ -194,6 +195,8 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--size", type=int, default=500, help="500 (committed bed) or e.g. 5000")
     ap.add_argument("--models", default=None, help="hertz,nonlocal (default both)")
+    ap.add_argument("--windows", default="low,high", type=lambda v: v.split(","),
+                    help="500 bed: which windows (default low,high)")
     ap.add_argument("--np", type=int, default=1)
     ap.add_argument("--timeout", type=int, default=240, help="per run (s)")
     ap.add_argument("--merge", action="store_true",
