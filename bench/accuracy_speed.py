@@ -196,12 +196,15 @@ def main():
     ap.add_argument("--size", type=int, default=500, help="500 (committed bed) or e.g. 5000")
     ap.add_argument("--models", default=None, help="hertz,nonlocal (default both)")
     ap.add_argument("--windows", default="low,high", type=lambda v: v.split(","),
-                    help="500 bed: which windows (default low,high)")
+                    help="500 bed: which windows (default low,high; --quick has only low)")
     ap.add_argument("--np", type=int, default=1)
     ap.add_argument("--timeout", type=int, default=240, help="per run (s)")
     ap.add_argument("--merge", action="store_true",
                     help="keep the rows of other models/windows already in points.csv")
     args = ap.parse_args()
+    if not set(args.windows) <= {"low", "high"} or (args.quick and "low" not in args.windows):
+        ap.error(f"--windows {','.join(args.windows)}: expected low and/or high "
+                 "(--quick: low)")
     cmd = " ".join(shlex.quote(a) for a in [common.PY] + sys.argv)
     models = (args.models or "hertz,nonlocal").split(",")
     # rows of the models not run now are kept: the Hertz and nonlocal halves can run apart
