@@ -93,8 +93,7 @@ def main():
                      "residual": res.residual, "p_top": p, "seconds": sec,
                      "ms_per_iteration": 1e3 * sec / max(res.iterations, 1)})
     ev = system.evaluate()
-    s, c = ev.state, system.contacts
-    nc = c._scatter_abs @ np.concatenate([(s.P > 0).astype(float), (s.Pw > 0).astype(float)])
+    nc = system.contacts.contact_counts(ev.state)
     part = system.part
     gn = part.allgather_owned(np.linalg.norm(ev.grad, axis=1) / ev.f_mean)
     nc = part.allgather_owned(nc)

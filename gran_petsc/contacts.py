@@ -106,6 +106,10 @@ class Contacts:
         its diagonal block of K without the geometric term, over 1)."""
         return self._scatter_abs @ np.concatenate([s.dP, s.dPw])
 
+    def contact_counts(self, s: ContactState) -> np.ndarray:
+        """Number of force-carrying contacts (pairs and walls) on each owned particle."""
+        return self._scatter_abs @ np.concatenate([s.P > 0, s.Pw > 0]).astype(float)
+
     def energy(self, s: ContactState) -> float:
         """This rank's share of U = sum 2/5 P delta (frozen gamma_NL)."""
         e = 0.4 * (np.dot(self.weight, s.P * np.maximum(s.delta, 0.0))
