@@ -11,8 +11,10 @@ bottom 0, height 2.100134408602151, E 7000, nu 0.35, max_overlap 0.5.
   window "low":  rho 0.62 -> 0.64 (quick: 3 steps to 0.63; full: 6 steps);
   window "high": from the equilibrium near rho 0.84 of a Hertz compaction of the same bed
                  (bench/work/states500/, default solver) -> +0.01 in 3 steps.
-  --size 5000:   a deposited 5,000 bed (die 2.5 mm) equilibrated at rho 0.65 (as in
-                 core_bench.py) -> 0.66 in 3 steps.
+  --size 5000:   window "low" (named n5000): a deposited 5,000 bed (die 2.5 mm) equilibrated
+                 at rho 0.65 (as in core_bench.py) -> 0.66 in 3 steps; window "high" (n5000_high):
+                 the written step nearest rho 0.84 of the Hertz nu 0.35 paper study at that N
+                 (bench/paper_study.py --n 5000 --nu 0.35) -> +0.01 in 3 steps.
 Each configuration is one `gran-petsc run` with PETSc options on the command line (np 1 by
 default, `timeout` per run).  The reference is the same window at -gran_ftol 1e-10 (lm with
 its default linear solver; nonlocal: also nonlocal_tol 1e-12).  Errors at the last step: relative error of
@@ -77,13 +79,29 @@ def configs(model, quick):
     return out
 
 
+def paper_state(n, rho):
+    """The written step nearest rho of the Hertz nu 0.35 paper study at N = n."""
+    run = common.WORK / "paper_study" / f"n{n}_hertz_nu0.35" / "run"
+    if not (run / "results.h5").exists():
+        sys.exit(f"accuracy_speed: the high window at N = {n} starts from {run}: run "
+                 f"`bench/paper_study.py --n {n} --nu 0.35` first")
+    return common.written_state(run, rho, common.die_radius_for(n))
+
+
 def windows(args):
     if args.size and args.size != 500:
-        from core_bench import prepare_equilibrium
+        w = []
+        if "low" in args.windows:
+            from core_bench import prepare_equilibrium
 
-        bed, info = prepare_equilibrium(args.size, 0.65, 2, args.timeout * 3)
-        return [("n%d" % args.size, bed, info["die_radius"], info["height"], info["rho"],
-                 info["rho"] + 0.01, 3)]
+            bed, info = prepare_equilibrium(args.size, 0.65, 2, args.timeout * 3)
+            w.append(("n%d" % args.size, bed, info["die_radius"], info["height"], info["rho"],
+                      info["rho"] + 0.01, 3))
+        if "high" in args.windows:
+            bed, h, rho = paper_state(args.size, 0.84)
+            w.append(("n%d_high" % args.size, bed, common.die_radius_for(args.size), h, rho,
+                      rho + 0.01, 3))
+        return w
     w = [("low", common.BED500, 1.0, common.BED500_HEIGHT, 0.62, 0.63 if args.quick else 0.64,
           3 if args.quick else 6)]
     if not args.quick and "high" in args.windows:
@@ -192,19 +210,21 @@ def plot(rows, png, title):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="fewer configurations (on the 500 "
+                    "bed also only the low window, 3 steps)")
     ap.add_argument("--size", type=int, default=500, help="500 (committed bed) or e.g. 5000")
     ap.add_argument("--models", default=None, help="hertz,nonlocal (default both)")
     ap.add_argument("--windows", default="low,high", type=lambda v: v.split(","),
-                    help="500 bed: which windows (default low,high; --quick has only low)")
+                    help="which windows (default low,high; --quick on the 500 bed: low)")
     ap.add_argument("--np", type=int, default=1)
     ap.add_argument("--timeout", type=int, default=240, help="per run (s)")
     ap.add_argument("--merge", action="store_true",
                     help="keep the rows of other models/windows already in points.csv")
     args = ap.parse_args()
-    if not set(args.windows) <= {"low", "high"} or (args.quick and "low" not in args.windows):
+    if not set(args.windows) <= {"low", "high"} or (args.quick and args.size == 500
+                                                     and "low" not in args.windows):
         ap.error(f"--windows {','.join(args.windows)}: expected low and/or high "
-                 "(--quick: low)")
+                 "(--quick on the 500 bed: low)")
     cmd = " ".join(shlex.quote(a) for a in [common.PY] + sys.argv)
     models = (args.models or "hertz,nonlocal").split(",")
     # rows of the models not run now are kept: the Hertz and nonlocal halves can run apart

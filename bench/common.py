@@ -353,9 +353,18 @@ def state500(rho, **kw):
     out, rows = path500(**kw)
     if not rows:
         raise RuntimeError(f"path500 {kw} produced no steps")
-    k = int(min(rows, key=lambda r: abs(r["rho"] - rho))["step"])
+    return written_state(out, rho, 1.0)
+
+
+def written_state(out, rho, die_radius):
+    """Bed CSV (beside the run dir) + height + rho of the written step of a CLI run whose rho
+    is closest to `rho`: a converged equilibrium to start a window from."""
+    import h5py
+
+    with h5py.File(Path(out) / "results.h5", "r") as f:
+        k = min(_written_steps(f), key=lambda s: abs(float(f["steps"][str(s)].attrs["rho"]) - rho))
     x, r, rho_k = state_from_run(out, k)
-    bed = out.parent / f"state_step{k}.csv"
+    bed = Path(out).parent / f"state_step{k}.csv"
     if not bed.exists():
         write_bed_csv(bed, x, r)
-    return bed, height_for(r, 1.0, rho_k), rho_k
+    return bed, height_for(r, die_radius, rho_k), rho_k
