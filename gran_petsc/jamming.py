@@ -88,16 +88,17 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
         final_solver.reset()   # depends only on its start: a resumed jamming is the same
         res, p = relax(height, final_solver)
         if not res.converged:
-            saved.copy(system.X)
+            saved.copy(system.X)          # back to the state polish started from
             full = Equilibrium(system, method="fire")
             full.ftol, full.max_it = final_solver.ftol, 3 * fire.max_it
             res_f, p_f = relax(height, full)
-            system.X.copy(saved)
+            x_fire = system.X.copy()
             res, p = relax(height, final_solver)
             if not res.converged and res_f.residual < res.residual:
-                saved.copy(system.X)
+                x_fire.copy(system.X)
                 system.rebuild()
                 res, p = res_f, p_f
+            x_fire.destroy()
         return res, p
 
     def solve_jammed(height, critical, pushed=0):

@@ -86,6 +86,13 @@ def prepare_dir(out: Path, scene, comm, resume=False, overwrite=False) -> int:
     return first
 
 
+def _remove(p: Path):
+    if p.is_dir():
+        shutil.rmtree(p)
+    else:
+        p.unlink()
+
+
 def _prepare(out: Path, scene, resume, overwrite) -> int:
     run_json = out / "run.json"
     if out.exists() and not out.is_dir():
@@ -96,7 +103,7 @@ def _prepare(out: Path, scene, resume, overwrite) -> int:
         if not _nothing_written(out):
             raise UserError(f"--resume: {out} holds no run (no run.json)")
         for p in out.iterdir() if out.exists() else []:
-            p.rmdir() if p.is_dir() else p.unlink()
+            _remove(p)
         resume = False
     if resume:
         meta = json.loads(run_json.read_text())
@@ -116,7 +123,7 @@ def _prepare(out: Path, scene, resume, overwrite) -> int:
             raise UserError(f"--out {out}: not a gran-petsc result directory; refusing to "
                             "overwrite other files")
         for p in ours:
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
+            _remove(p)
         for p in out.glob(".*.tmp"):
             p.unlink()
     try:
