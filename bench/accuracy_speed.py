@@ -232,6 +232,16 @@ def main():
     all_rows = [r for r in (common.read_csv_rows(prev) if prev.exists() else [])
                 if r.get("model") not in models or r.get("window") not in
                 [w[0] for w in windows(args)]] if args.merge else []
+    def save(rows):
+        OUT.mkdir(parents=True, exist_ok=True)
+        common.write_csv(OUT / "points.csv", rows, command=cmd,
+                         extra={"error_definitions": "err_p_top_rel = |p - p_ref|/p_ref at "
+                                "the last step; err_z_abs = |Z - Z_ref|; err_fbar_ks = "
+                                "two-sample KS statistic of pp f-bar; err_fbar_hist_l1 = "
+                                "L1 distance of f-bar densities (61 bins)",
+                                "reference": "lm, default KSP/PC, -gran_ftol 1e-10 "
+                                "(nonlocal: nonlocal_tol 1e-12)"})
+
     for win in windows(args):
         for model in models:
             ref_opts = ["-gran_method", "lm", "-gran_ftol", "1e-10"]
@@ -240,6 +250,7 @@ def main():
                                         args)
             rrow["is_reference"] = 1
             all_rows.append(rrow)
+            save(all_rows)
             print(f"[acc] {win[0]} {model} reference: {rrow['status']} "
                   f"{rrow['solver_seconds']:.2f} s", flush=True)
             if rdir is None:
@@ -251,6 +262,7 @@ def main():
                 row, d, srows = run_one(win, model, name, petsc, extra, args)
                 compare(row, d, srows, ref)
                 rows.append(row)
+                save(all_rows + rows)   # a sweep stopped part-way keeps what it measured
                 print(f"[acc] {win[0]} {model} {name}: {row['status']} "
                       f"{row['solver_seconds']:.2f} s  err_p {row.get('err_p_top_rel', '-')}",
                       flush=True)
@@ -262,18 +274,11 @@ def main():
             for i in front:
                 names[i]["pareto_p_top"] = 1
             all_rows += rows
-            OUT.mkdir(parents=True, exist_ok=True)
             plot(rows, OUT / f"pareto_{win[0]}_{model}.png",
                  f"gran-petsc accuracy vs speed: window {win[0]} (rho {win[4]:.4f} -> "
                  f"{win[5]:.4f}, {win[6]} steps), {model}, np {args.np}; reference "
                  f"{rrow['solver_seconds']:.2f} s")
-            common.write_csv(OUT / "points.csv", all_rows, command=cmd,
-                             extra={"error_definitions": "err_p_top_rel = |p - p_ref|/p_ref at "
-                                    "the last step; err_z_abs = |Z - Z_ref|; err_fbar_ks = "
-                                    "two-sample KS statistic of pp f-bar; err_fbar_hist_l1 = "
-                                    "L1 distance of f-bar densities (61 bins)",
-                                    "reference": "lm, default KSP/PC, -gran_ftol 1e-10 "
-                                    "(nonlocal: nonlocal_tol 1e-12)"})
+            save(all_rows)
     print(f"[acc] wrote {OUT}")
 
 
