@@ -2,7 +2,9 @@
 """Fold or solver?  The coupled tangent stiffness along a nonlocal compaction, near where it stops.
 
     .venv/bin/python bench/fold_diag.py --run bench/work/paper_study/n1000_nonlocal_nu0.45 \
-        --steps 80,90,100,105,110,checkpoint
+        --steps 90,100,105,110
+    .venv/bin/python bench/fold_diag.py --run bench/work/paper_study/n1000_nonlocal_nu0.45 \
+        --steps checkpoint --refine 0.5:32
 
 A load step of the nonlocal model can fail because the equilibrium path has no continuation
 (a limit point: the law's fold, collectively) or because the solver does not find one that
@@ -17,6 +19,8 @@ die; |J u| is reported):
 sigma_min(J)/k, the smallest real part of an eigenvalue of J / k, and the smallest eigenvalue
 of its symmetric part / k.  One row per step to --csv (default
 bench/results/paper_study/fold_diag.csv, appended) with command, machine and date.
+--refine then follows the path from the last state in small substeps with Newton alone, to
+where it stops, and analyzes substeps on the way (3 x ~3 min at 1,000 spheres).
 A smallest eigenvalue heading for 0 as rho approaches the failed step says: limit point; the
 softest mode of the symmetric part tells whether it spans the bed or a few particles
 (participation ratio, largest share of one particle).
@@ -53,6 +57,9 @@ def read_state(run, step):
         with h5py.File(run / "checkpoint.h5", "r") as f:
             return f["particles/x"][()], float(f.attrs["rho"]), int(f.attrs["step"])
     with h5py.File(run / "results.h5", "r") as f:
+        if str(step) not in f["steps"]:
+            sys.exit(f"fold_diag: step {step} was not written in {run} (written: "
+                     f"{', '.join(sorted(f['steps'].keys(), key=int))})")
         g = f["steps"][str(step)]
         return g["particles/x"][()], float(g.attrs["rho"]), int(step)
 
