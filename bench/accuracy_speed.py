@@ -232,6 +232,7 @@ def main():
     all_rows = [r for r in (common.read_csv_rows(prev) if prev.exists() else [])
                 if r.get("model") not in models or r.get("window") not in
                 [w[0] for w in windows(args)]] if args.merge else []
+
     def save(rows):
         OUT.mkdir(parents=True, exist_ok=True)
         common.write_csv(OUT / "points.csv", rows, command=cmd,
