@@ -90,12 +90,17 @@ def tangent(system, dofs, h):
     return J
 
 
+def _householder(u):
+    """v with H = I - 2 v v^T taking the unit vector u to -+e_1."""
+    v = u.copy()
+    v[0] += np.copysign(1.0, u[0])
+    return v / np.linalg.norm(v)
+
+
 def deflate(J, u):
     """J on the complement of the unit vector u: (H J H)[1:, 1:], H the Householder
     reflection taking u to e_1 (u a null vector of J: the rest of the spectrum is kept)."""
-    v = u.copy()
-    v[0] += np.copysign(1.0, u[0])
-    v /= np.linalg.norm(v)
+    v = _householder(u)
     HJ = J - 2.0 * np.outer(v, v @ J)
     HJH = HJ - 2.0 * np.outer(HJ @ v, v)
     return HJH[1:, 1:]
@@ -103,9 +108,7 @@ def deflate(J, u):
 
 def deflated_to_full(y, u):
     """A vector of the deflated space back in full coordinates: H [0, y]."""
-    v = u.copy()
-    v[0] += np.copysign(1.0, u[0])
-    v /= np.linalg.norm(v)
+    v = _householder(u)
     z = np.concatenate([[0.0], y])
     return z - 2.0 * v * (v @ z)
 
