@@ -533,6 +533,10 @@ class Fire:
                 step *= dmax / big
             x += step.ravel()
             del x
-            if moved + dmax > 0.25 * sysm.margin:
+            # the list holds while nothing moved more than margin/2 (neighbors.py) and a step
+            # moves a particle at most sqrt(3) dmax: rebuild only when the next step could
+            # pass margin/2 (a 40,000 bed flowing near jamming rebuilt every ~8 iterations
+            # at the former margin/4, a quarter of FIRE's time)
+            if moved + 2.0 * dmax > 0.5 * sysm.margin:
                 sysm.rebuild()
             it += 1
