@@ -46,6 +46,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import common  # noqa: E402
+from gran_petsc import observables  # noqa: E402
 from gran_petsc import options as gopt  # noqa: E402
 from gran_petsc.app import load_bed, make_die, make_system, make_walls, scene_from_arg  # noqa: E402
 from gran_petsc.walls import Die  # noqa: E402
@@ -140,7 +141,7 @@ def analyze(scene_path, run, steps, h_rel, label):
         ev = system.evaluate(frozen=False)
         k = system.mean_stiffness(ev)
         cnt = system.contacts.contact_counts(ev.state)
-        keep = cnt >= 4          # rattlers (< 4 contacts, as in the output) left out
+        keep = cnt >= observables.RATTLER_CONTACTS   # rattlers left out, as in the output
         dofs = (3 * np.flatnonzero(keep)[:, None] + np.arange(3)).ravel()
         J = tangent(system, dofs, h_rel * system.r_mean) / k
         # frictionless spheres in a round die: rotation about the die axis costs nothing

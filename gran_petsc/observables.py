@@ -11,6 +11,9 @@ import math
 
 import numpy as np
 
+# a rattler: fewer force-carrying contacts than d + 1 = 4, so it cannot be force-bearing in 3-D
+RATTLER_CONTACTS = 4
+
 
 def coordination(system, ev, eps_tol, gap):
     """Mean Z over bulk particles (NaN if there are none) and the per-owned-particle Z."""

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gran_petsc import __version__
+from gran_petsc import __version__, observables
 from gran_petsc.errors import UserError
 
 SUMMARY_COLUMNS = ["step", "rho", "p_top", "p_bottom", "p_wall", "z_mean", "n_pp", "n_pw",
@@ -284,7 +284,8 @@ class ResultWriter:
         particles = {"particles/x": block[:, 0:3], "particles/displacement": block[:, 3:6],
                      "particles/contacts": block[:, 6].astype(np.int32),
                      "particles/force_sum": block[:, 7],
-                     "particles/rattler": (block[:, 6] < 4).astype(np.uint8)}
+                     "particles/rattler":
+                         (block[:, 6] < observables.RATTLER_CONTACTS).astype(np.uint8)}
         pp = act & c.owned_a
         pw = actw
         a_pp, a_pw = c.radius(s)

@@ -13,10 +13,11 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
+from gran_petsc.observables import RATTLER_CONTACTS
+
 __all__ = ["bed_summary", "packing_profile"]
 
 _CONTACT_TOL = 1e-7     # contact if gap <= this * mean radius
-_RATTLER_CONTACTS = 4   # fewer contacts than d + 1 = 4 cannot be force-bearing in 3-D
 
 
 def _check(x, r, die_radius):
@@ -109,7 +110,7 @@ def bed_summary(x, r, die_radius, floor_z=0.0, center=(0.0, 0.0), gap=None,
     out["n_bulk_particles"] = int(bulk.sum())
     if bulk.any():
         out["contacts_per_particle_bulk"] = float(total[bulk].mean())
-        out["rattler_fraction_bulk"] = float(np.mean(total[bulk] < _RATTLER_CONTACTS))
+        out["rattler_fraction_bulk"] = float(np.mean(total[bulk] < RATTLER_CONTACTS))
     else:
         out["contacts_per_particle_bulk"] = math.nan
         out["rattler_fraction_bulk"] = math.nan
