@@ -103,7 +103,9 @@ def main(argv=None) -> int:
 
     import petsc4py
 
-    petsc4py.init([sys.argv[0]] + petsc_args)
+    # Python handles the signals (below); PETSc restoring defaults at finalize would let a
+    # second SIGTERM kill the exiting run
+    petsc4py.init([sys.argv[0], "-no_signal_handler"] + petsc_args)
     from mpi4py import MPI
 
     from gran_petsc.errors import SolverFailure, UserError
@@ -111,10 +113,16 @@ def main(argv=None) -> int:
     err_comm = MPI.COMM_WORLD.Dup()
     import signal
 
-    def _terminate(signum, frame):  # SIGTERM behaves like Ctrl-C: stop, keep complete steps
+    def _stop(signum, frame):
+        """SIGTERM behaves like Ctrl-C: stop, keep complete steps.  Later signals (mpirun
+        forwards one to each rank, users press Ctrl-C twice) must not break the clean-up."""
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGTERM, _stop)
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:   # a background job keeps it off
+        signal.signal(signal.SIGINT, _stop)
     try:
         if args.command == "options":
             from gran_petsc.options import reference

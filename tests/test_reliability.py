@@ -69,6 +69,8 @@ def test_signal_stops_after_last_complete_step(tmp_path, scene, sig):
             break
         time.sleep(0.1)
     p.send_signal(sig)
+    time.sleep(0.05)
+    p.send_signal(sig)      # a second one (Ctrl-C twice, mpirun forwarding) changes nothing
     _, err = p.communicate(timeout=60)
     assert p.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err
