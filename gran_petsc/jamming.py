@@ -2,7 +2,9 @@
 
 Protocol (paper Sec. 1: "progressively moving the upper punch until particle rearrangement
 and small deformations lead to a jammed configuration"):
-  * move the punch down by an increment (start: [jamming] increment x mean radius), relax;
+  * move the punch down by an increment (start: [jamming] increment x mean radius), scale
+    the positions with the gap (-gran_jam_predictor affine: the compression need not travel
+    down from the punch by relaxation; 5,000 spheres jam in 363 s, not > 770 s), relax;
     a relaxed state whose mean contact force is below 1 % of the jamming force scale
     f_jam = p_jam (2R)^2 is unloaded (the bed rearranged without carrying load);
   * the increment grows x1.5 after an easy relaxation and halves after a failed one;
@@ -72,7 +74,13 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
     h = die.height0
     saved = system.X.duplicate()
 
-    def relax(height, eq=fire):
+    affine = gopt.get_str("gran_jam_predictor") == "affine"
+
+    def relax(height, eq=fire, height_from=None):
+        """Relax at punch gap `height`; from `height_from` the positions are first scaled
+        with the gap (affine), so the compression need not travel down from the punch."""
+        if affine and height_from is not None:
+            die.compress(system.X.getArray().reshape(-1, 3), height_from, height)
         system.set_walls(die.walls(height))
         system.rebuild()
         res = eq.solve()
@@ -113,9 +121,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
             status(k, height, p, res, f"jammed state not converged ({res.reason}, residual "
                    f"{res.residual:.1e}); one more increment")
             k += 1
-            x = system.X.getArray().reshape(-1, 3)
-            x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * ((height - inc_max) / height)
-            del x
+            die.compress(system.X.getArray().reshape(-1, 3), height, height - inc_max)
             height -= inc_max
             system.X.copy(saved)
             save(height, p, pushes=i + 1)
@@ -170,7 +176,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
                         f"(rho {die.density(solid_volume, h):.4f}, p_top {p:.2e} MPa < "
                         f"{p_jam:.2e}); raise [jamming] max_steps or increment")
                 saved.copy(system.X)
-                res, p_try = relax(h - inc)
+                res, p_try = relax(h - inc, height_from=h)
                 if not res.converged and p_try < 0.1 * p_jam:
                     h, p = h - inc, p_try
                     system.X.copy(saved)
@@ -213,7 +219,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
                 k += 1
                 x_loose.copy(system.X)
                 h_mid = 0.5 * (h + h_loose)
-                res_m, p_m = relax(h_mid)
+                res_m, p_m = relax(h_mid, height_from=h_loose)
                 if not res_m.converged:
                     break
                 if p_m >= p_jam:

@@ -157,10 +157,8 @@ class Compaction:
             X.scale(1.0 + t)
             X.axpy(-t, self._x_prev)
         if self.predictor == "affine" and self.path.die is not None and lam_to != lam_from:
-            zb = self.path.die.bottom
-            scale = self.path.height(lam_to) / self.path.height(lam_from)
-            x = sysm.X.getArray().reshape(-1, 3)
-            x[:, 2] = zb + (x[:, 2] - zb) * scale
+            self.path.die.compress(sysm.X.getArray().reshape(-1, 3),
+                                   self.path.height(lam_from), self.path.height(lam_to))
         sysm.set_walls(self.path.walls(lam_to))
         sysm.rebuild()
 

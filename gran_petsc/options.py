@@ -36,6 +36,9 @@ GRAN_OPTIONS = {
     "gran_jam_fire_max_it": ("20000", "jamming: FIRE iterations per relaxation (3x for the "
                              "jammed state solved in full); a relaxation that needs more is "
                              "decided by its pressure (README, Jamming)"),
+    "gran_jam_predictor": ("affine", "jamming: start of each punch step: affine (scale "
+                           "positions with the punch gap) or none (the punch pushes the top "
+                           "layer, the bed follows by relaxing)"),
     "gran_fire_mass": ("stiffness", "FIRE masses: stiffness (each particle's contact "
                        "stiffness: FIRE preconditioned by diag K) or unit"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
@@ -70,7 +73,8 @@ CHECKS = {
     "gran_method": METHODS,
     "gran_ftol": ("real", *POSITIVE), "gran_max_it": ("int", 1, False),
     "gran_max_cuts": ("int", *NONNEG), "gran_overlap_floor": ("real", *NONNEG),
-    "gran_predictor": ("affine", "secant", "none"), "gran_fallback": ("fire", "none"),
+    "gran_predictor": ("affine", "secant", "none"),
+    "gran_jam_predictor": ("affine", "none"), "gran_fallback": ("fire", "none"),
     "gran_fallback_ftol": ("real", *POSITIVE), "gran_fallback_max_it": ("int", 1, False),
     "gran_fallback_nonlocal": ("coupled", "frozen"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),

@@ -112,5 +112,10 @@ class Die:
     def density(self, solid_volume, height):
         return solid_volume / (self.area * height)
 
+    def compress(self, x, height_from, height_to):
+        """Scale the heights above the lower punch with the punch gap (the affine predictor);
+        x: (n, 3) positions, changed in place."""
+        x[:, 2] = self.bottom + (x[:, 2] - self.bottom) * (height_to / height_from)
+
     def height_for(self, solid_volume, rho):
         return solid_volume / (self.area * rho)

@@ -140,6 +140,23 @@ def test_jamming_decides_when_relaxation_is_too_slow(tmp_path):
     assert float(b[-1]["p_top"]) == pytest.approx(float(a[-1]["p_top"]), rel=0.1)
 
 
+def test_jamming_predictors_find_the_same_jamming_point(tmp_path):
+    """The affine predictor (positions scaled with the punch gap before each relaxation) is
+    only a start: with it or without it (the punch pushes the top layer, the bed follows)
+    the bed jams at the same density, step 0 carries load in force balance, and far past
+    jamming both carry the same load."""
+    o1, _ = run_scene(tmp_path, JAM_SCENE, out="affine", timeout=120)
+    o2, _ = run_scene(tmp_path, JAM_SCENE, out="none", timeout=120,
+                      extra=("-gran_jam_predictor", "none"))
+    a, b = read_summary(o1), read_summary(o2)
+    assert len(a) == len(b) == 6
+    for rows in (a, b):
+        assert float(rows[0]["p_top"]) >= 1e-6 * 1000.0
+        assert all(float(r["residual"]) < 1e-6 for r in rows)
+    assert abs(float(b[0]["rho"]) - float(a[0]["rho"])) < 0.01
+    assert float(b[-1]["p_top"]) == pytest.approx(float(a[-1]["p_top"]), rel=0.1)
+
+
 def test_jamming_stops_creeping_at_the_critical_point(tmp_path):
     """Unrelaxed states between 0.1 p_jam and p_jam halve the increment; at the floor (R/32)
     they are solved in full instead of creeping on (found at 5,000 spheres: 10+ relaxations
