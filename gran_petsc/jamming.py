@@ -4,7 +4,7 @@ Protocol (paper Sec. 1: "progressively moving the upper punch until particle rea
 and small deformations lead to a jammed configuration"):
   * move the punch down by an increment (start: [jamming] increment x mean radius), scale
     the positions with the gap (-gran_jam_predictor affine: the compression need not travel
-    down from the punch by relaxation; 5,000 spheres jam in 363 s, not > 770 s), relax;
+    down from the punch by relaxation: faster below the jamming point, bench/README), relax;
     a relaxed state whose mean contact force is below 1 % of the jamming force scale
     f_jam = p_jam (2R)^2 is unloaded (the bed rearranged without carrying load);
   * the increment grows x1.5 after an easy relaxation and halves after a failed one;
