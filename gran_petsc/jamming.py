@@ -14,6 +14,10 @@ and small deformations lead to a jammed configuration"):
     p_top >= p_jam as jammed (the final polish below then solves it in full); only in
     between is the increment halved, down to 1/32 R: there the state is taken as critical
     and solved in full (halving further only creeps along the jamming point);
+  * a critical state that, solved in full, carries less than p_jam puts the approach in the
+    critical zone: the increment goes back to R/4 and an unrelaxed in-between state is
+    solved in full at once (at 40,000 spheres creeping by R/32 cost 10-15 min per
+    Delta rho 4e-4, each floor state relaxing to no load; bench/README);
   * once a relaxed state carries p_top >= p_jam (default 1e-6 E) the bed is jammed; if the
     pressure overshot 10 p_jam, bisect the punch gap between the last unloaded and the
     jammed state (at most 6 times) to land in [p_jam, 10 p_jam];
@@ -135,7 +139,8 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
         """The checkpoint: enough to go on from here (the approach, or push `pushes`)."""
         if checkpoint is not None:
             checkpoint({"height": height, "p_top": p, "increment": inc, "punch_step": k,
-                        "height_loose": h_loose, "pushes": pushes}, system.X, x_loose)
+                        "height_loose": h_loose, "pushes": pushes, "critical_zone": int(zone)},
+                       system.X, x_loose)
 
     t_last = t0
 
@@ -148,7 +153,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
         t_last = now
 
     x_loose = system.X.duplicate()   # last unloaded state (at gap h_loose)
-    k, pushed, h_loose = 0, 0, h
+    k, pushed, h_loose, zone = 0, 0, h, False
     try:
         if start is None:
             res, p = relax(h)
@@ -159,6 +164,7 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
                                      float(st["increment"]), int(st["punch_step"]),
                                      float(st["height_loose"]))
             pushed = int(st.get("pushes", 0))   # > 0: stopped in solve_jammed's pushes
+            zone = bool(st.get("critical_zone", 0))
             system.X.setArray(x.ravel())
             x_loose.setArray(xl.ravel())
             what = f"the push {pushed} of" if pushed else "the approach after"
@@ -187,13 +193,14 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
                     continue        # near the jamming point: the increment does not grow
                 # at the increment floor, smaller increments only creep along the jamming
                 # point (each relaxation failing its budget again): solve this state in full
-                if not res.converged and (p_try >= p_jam or inc <= inc_critical):
+                if not res.converged and (p_try >= p_jam or inc <= inc_critical or zone):
                     h, p = h - inc, p_try
                     system.X.copy(saved)
                     critical = True
                     what = ("jammed? (not relaxed: " if p_try >= p_jam else
                             "critical (not relaxed: ")
-                    extra = "" if p_try >= p_jam else ", increment at its floor"
+                    extra = ("" if p_try >= p_jam else ", critical zone" if zone else
+                             ", increment at its floor")
                     status(k, h, p, res, f"{what}{res.reason}{extra}; solved in full below)")
                     break
                 if not res.converged:
@@ -235,10 +242,15 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
             pushed = 0
             if p >= p_jam:
                 break
-            # the unrelaxed state only looked jammed: relaxed in full it carries no load
-            status(k, h, p, res, "below p_jam (relaxed in full); approach goes on")
+            # the unrelaxed state only looked jammed: relaxed in full it carries less than
+            # p_jam (at 40,000 spheres: no load, the bed rearranged); creeping on at the
+            # floor would cost a full solve per R/32
+            status(k, h, p, res, "below p_jam (relaxed in full); approach goes on by R/4 "
+                   "(critical zone)")
+            zone, inc = True, inc_max
             h_loose = h
             system.X.copy(x_loose)
+            system.X.copy(saved)    # the approach goes on from the relaxed state
     finally:
         saved.destroy()
         x_loose.destroy()

@@ -160,11 +160,20 @@ def test_jamming_predictors_find_the_same_jamming_point(tmp_path):
 def test_jamming_stops_creeping_at_the_critical_point(tmp_path):
     """Unrelaxed states between 0.1 p_jam and p_jam halve the increment; at the floor (R/32)
     they are solved in full instead of creeping on (found at 5,000 spheres: 10+ relaxations
-    of 20,000 FIRE iterations each, Delta rho ~ 5e-4 apart).  A high jamming pressure and a
-    small FIRE budget put this 64-sphere bed there."""
+    of 20,000 FIRE iterations each, Delta rho ~ 5e-4 apart).  A floor state that relaxes in
+    full below p_jam puts the approach in the critical zone: it goes on by R/4 (found at
+    40,000 spheres: R/32 steps of 10-15 min, each relaxing to no load).  A high jamming
+    pressure and a small FIRE budget put this 64-sphere bed there."""
     scene = JAM_SCENE.replace("[die]", "[jamming]\npressure = 0.05\n[die]")
     out, p = run_scene(tmp_path, scene, timeout=120, extra=("-gran_jam_fire_max_it", "300"))
-    assert "increment at its floor" in p.stdout + p.stderr
+    log = (p.stdout + p.stderr).splitlines()
+    assert any("increment at its floor" in line for line in log)
     rows = read_summary(out)
     assert float(rows[0]["p_top"]) >= 0.05
     assert all(float(r["residual"]) < 1e-6 for r in rows)
+    # the punch step after entering the zone moves the punch by R/4: gap h = V_s / (A rho)
+    jam = [line for line in log if line.startswith("jam ")]
+    k = next(i for i, line in enumerate(jam) if "critical zone)" in line)
+    rho_a, rho_b = (float(jam[i].split()[3]) for i in (k, k + 1))
+    v_over_a = 64 * 4 / 3 * 0.1**3 / 0.3462**2          # JAM_SCENE: 64 spheres, R 0.1
+    assert v_over_a / rho_a - v_over_a / rho_b == pytest.approx(0.25 * 0.1, rel=0.05)

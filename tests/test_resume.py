@@ -167,3 +167,26 @@ def test_killed_during_the_pushes_resumes_there(tmp_path):
         return [re.sub(r"  [0-9.]+ s  ", "  ", ln) for ln in lines]
     assert untimed(jam) == untimed(pushes[2:])
     assert r.stderr.strip().splitlines()[-1] == ref.stderr.strip().splitlines()[-1]
+
+
+def test_killed_in_the_critical_zone_resumes_in_it(tmp_path):
+    """Once a critical state relaxed in full below p_jam, the approach goes on by R/4
+    (the critical zone); a run killed there resumes in the zone, not creeping at the floor,
+    and ends where the uninterrupted run does."""
+    scene = JAM_SCENE.replace("[die]", "[jamming]\npressure = 0.05\n[die]")
+    (tmp_path / "s.toml").write_text(scene)
+    opts = ["-gran_jam_fire_max_it", "300"]
+    ref = gran("run", tmp_path / "s.toml", "--out", tmp_path / "ref", *opts, timeout=300)
+    jam = [ln for ln in ref.stdout.splitlines() if ln.startswith("jam ")]
+    zone = int(next(ln for ln in jam if "(critical zone)" in ln).split()[1])
+    out = tmp_path / "part"
+    env = dict(ENV, GRAN_PETSC_KILL_JAM=str(zone + 1))
+    p = subprocess.run([GRAN, "run", str(tmp_path / "s.toml"), "--out", str(out), *opts],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode != 0
+    with h5py.File(out / "jamming.h5", "r") as f:
+        assert f.attrs["critical_zone"] == 1 and f.attrs["punch_step"] == zone + 1
+    r = gran("run", tmp_path / "s.toml", "--out", out, "--resume", *opts, timeout=300)
+    assert f"resuming the approach after punch step {zone + 1}" in r.stdout
+    assert [[x[c] for c in COLS] for x in read_summary(out)] == \
+        [[x[c] for c in COLS] for x in read_summary(tmp_path / "ref")]
