@@ -190,8 +190,12 @@ def run(scene_arg, out, resume=False, overwrite=False):
             if kill_at and int(kill_at) == state["punch_step"]:
                 os.kill(os.getpid(), signal.SIGKILL)
 
-        res = jam(system, solver, die, scene.jamming, bed.solid_volume(),
-                  checkpoint=checkpoint, start=start)
+        try:
+            res = jam(system, solver, die, scene.jamming, bed.solid_volume(),
+                      checkpoint=checkpoint, start=start)
+        except BaseException as e:   # run.json must not say "running" for a dead run
+            writer.finish("interrupted" if isinstance(e, KeyboardInterrupt) else "failed")
+            raise
         die = Die(die.radius, die.center, die.bottom, res.height)
         walls, disp, names = make_walls(scene, die)
         system.set_walls(walls)

@@ -1,6 +1,7 @@
 """Checkpoint/restart: kill -9 at random moments, HDF5 readable after each kill, --resume
 gives the same summary as an uninterrupted run; a different scene is refused."""
 
+import json
 import os
 import random
 import re
@@ -147,6 +148,7 @@ def test_killed_during_the_pushes_resumes_there(tmp_path):
     opts = ["-gran_jam_fire_max_it", "100", "-gran_max_it", "3"]
     ref = gran("run", tmp_path / "s.toml", "--out", tmp_path / "ref", *opts, check=False)
     assert ref.returncode == 3 and "did not converge" in ref.stderr
+    assert json.loads((tmp_path / "ref" / "run.json").read_text())["status"] == "failed"
     pushes = [ln for ln in ref.stdout.splitlines() if "one more increment" in ln]
     assert len(pushes) == 6
     first = int(pushes[0].split()[1]) + 1              # punch step of the first push
