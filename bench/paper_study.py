@@ -113,6 +113,8 @@ def main(argv=None):
               130: "interrupted (resume with the same command)"}.get(
         p.returncode, f"killed by signal {-p.returncode}" if p.returncode < 0
         else f"exit {p.returncode}")
+    if p.returncode not in (0, 130) and "gran-petsc: interrupted" in _tail(log):
+        status = "interrupted (resume with the same command)"   # mpirun's own code is 1
     last = rows[-1] if rows else {}
     row = {"tag": tag, "n": args.n, "model": args.model, "nu": args.nu, "np": args.np_,
            "resumed": int(resume), "rc": p.returncode, "status": status,
@@ -127,6 +129,12 @@ def main(argv=None):
     if rows:
         report(run_dir, wd, out, env)
     return 0
+
+
+def _tail(path, nbytes=4096):
+    with open(path, "rb") as fh:
+        fh.seek(max(0, fh.seek(0, 2) - nbytes))
+        return fh.read().decode(errors="replace")
 
 
 def report(run_dir, wd, out, env):
