@@ -9,8 +9,9 @@ Layout (README "Output"):
                     radius}; attrs step, rho, complete
   checkpoint.h5     the last converged state (positions, gamma_NL), for --resume
   jamming.h5        while the punch jams a generated bed: the state before the last punch
-                    step or push (punch gap, increment, positions, pushes done), so --resume
-                    continues an interrupted jamming; removed when the run completes
+                    step or push (punch gap, increment, positions, pushes done, critical
+                    zone), so --resume continues an interrupted jamming; removed when the
+                    run completes
   results.xdmf      ParaView index over the step files (gran_petsc.xdmf), with side files
                     steps/step_<k>_xdmf.h5 holding derived arrays (lines, wall geometry)
 
