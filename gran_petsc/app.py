@@ -170,70 +170,58 @@ def run(scene_arg, out, resume=False, overwrite=False):
             if system.nonlocal_model is not None and attrs.get("nonlocal_active"):
                 system.nonlocal_model.active = True
     writer = ResultWriter(out, system, scene, names, comm, die=die)
-    if resume and ckpt is None:
-        # killed before the first checkpoint: drop whatever step 0 left (summary row, files)
-        writer.restore(-1)
-    if scene.particles["generator"] and scene.particles["jam"] and first <= 0:
-        from gran_petsc.jamming import jam
-        from gran_petsc.output import read_jam_state
+    # run.json ends complete, interrupted (Ctrl-C, SIGTERM) or failed, jamming included
+    with writer.finishing():
+        if resume and ckpt is None:
+            # killed before the first checkpoint: drop whatever step 0 left (summary row, files)
+            writer.restore(-1)
+        if scene.particles["generator"] and scene.particles["jam"] and first <= 0:
+            from gran_petsc.jamming import jam
+            from gran_petsc.output import read_jam_state
 
-        start = read_jam_state(out) if resume else None
-        if start is not None:
-            gids = system.part.owned_gid
-            start = (start[0], start[1][gids], start[2][gids])
-        else:
-            log(f"gran-petsc: jamming the generated bed of {bed.n} particles")
-        kill_at = os.environ.get("GRAN_PETSC_KILL_JAM")   # testing hook: SIGKILL itself
+            start = read_jam_state(out) if resume else None
+            if start is not None:
+                gids = system.part.owned_gid
+                start = (start[0], start[1][gids], start[2][gids])
+            else:
+                log(f"gran-petsc: jamming the generated bed of {bed.n} particles")
+            kill_at = os.environ.get("GRAN_PETSC_KILL_JAM")   # testing hook: SIGKILL itself
 
-        def checkpoint(state, X, X_loose):
-            writer.write_jam_state(state, X, X_loose)
-            if kill_at and int(kill_at) == state["punch_step"]:
-                os.kill(os.getpid(), signal.SIGKILL)
+            def checkpoint(state, X, X_loose):
+                writer.write_jam_state(state, X, X_loose)
+                if kill_at and int(kill_at) == state["punch_step"]:
+                    os.kill(os.getpid(), signal.SIGKILL)
 
-        try:
             res = jam(system, solver, die, scene.jamming, bed.solid_volume(),
                       checkpoint=checkpoint, start=start)
-        except BaseException as e:   # run.json must not say "running" for a dead run
-            writer.finish("interrupted" if isinstance(e, KeyboardInterrupt) else "failed")
-            raise
-        die = Die(die.radius, die.center, die.bottom, res.height)
-        walls, disp, names = make_walls(scene, die)
-        system.set_walls(walls)
-        writer.die = die
-    path = build_path(scene, bed, walls, disp, die)
-    if ckpt is not None:
-        from gran_petsc.output import read_initial_positions
+            die = Die(die.radius, die.center, die.bottom, res.height)
+            walls, disp, names = make_walls(scene, die)
+            system.set_walls(walls)
+            writer.die = die
+        path = build_path(scene, bed, walls, disp, die)
+        if ckpt is not None:
+            from gran_petsc.output import read_initial_positions
 
-        writer.restore(first - 1)
-        x0 = read_initial_positions(out)
-        if x0 is not None:
-            writer.x0 = x0[system.part.owned_gid]
-        if first > path.steps:
-            log(f"gran-petsc: --resume: {out} is already complete "
-                            f"({path.steps} steps)")
-            writer.finish("complete")
-            return []
-        log(f"gran-petsc: resuming {out} at step {first} "
-                        f"(steps 0-{first - 1} complete)")
-    log(f"gran-petsc: {bed.n} particles on {comm.size} rank(s), "
-                    f"{len(walls)} walls, model {scene.model['contact']}, "
-                    f"solver {solver.method}; results in {out}")
-    if die is not None:
-        log(f"  die radius {die.radius} mm, rho {path.rho0:.4f} -> "
-                        f"{path.rho_final:.4f} in {path.steps} steps")
-    comp = Compaction(system, solver, path, writer, scene)
-    if ckpt is not None:
-        system.set_walls(path.walls(first - 1))
-    status = "failed"
-    try:
-        rows = comp.run(first_step=max(first, 0))
-        status = "complete"
-    except KeyboardInterrupt:
-        status = "interrupted"
-        raise
-    finally:
-        writer.finish(status)
-    return rows
+            writer.restore(first - 1)
+            x0 = read_initial_positions(out)
+            if x0 is not None:
+                writer.x0 = x0[system.part.owned_gid]
+            if first > path.steps:
+                log(f"gran-petsc: --resume: {out} is already complete "
+                                f"({path.steps} steps)")
+                return []
+            log(f"gran-petsc: resuming {out} at step {first} "
+                            f"(steps 0-{first - 1} complete)")
+        log(f"gran-petsc: {bed.n} particles on {comm.size} rank(s), "
+                        f"{len(walls)} walls, model {scene.model['contact']}, "
+                        f"solver {solver.method}; results in {out}")
+        if die is not None:
+            log(f"  die radius {die.radius} mm, rho {path.rho0:.4f} -> "
+                            f"{path.rho_final:.4f} in {path.steps} steps")
+        comp = Compaction(system, solver, path, writer, scene)
+        if ckpt is not None:
+            system.set_walls(path.walls(first - 1))
+        return comp.run(first_step=max(first, 0))
 
 
 def make_bed(scene_arg, out, jam=False, overwrite=False):

@@ -28,6 +28,7 @@ import json
 import math
 import os
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -431,6 +432,19 @@ class ResultWriter:
                 steps[str(k)] = h5py.ExternalLink(f"steps/step_{k:06d}.h5", "/")
         os.replace(tmp, path)
         _fsync_dir(self.out)
+
+    @contextmanager
+    def finishing(self):
+        """run.json's final status for the block: complete, interrupted or failed."""
+        status = "failed"
+        try:
+            yield
+            status = "complete"
+        except KeyboardInterrupt:
+            status = "interrupted"
+            raise
+        finally:
+            self.finish(status)
 
     def finish(self, status: str):
         if self.comm.rank == 0:
