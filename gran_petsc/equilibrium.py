@@ -13,6 +13,7 @@ Methods (option -gran_method):
   fire        FIRE 2.0 damped dynamics (Guenole et al. 2020), masses = contact stiffness
               (preconditioned by diag K): cheap iterations that follow
               rearrangements; used by the jamming protocol to approach the jammed state.
+  lbfgs       L-BFGS on U, FIRE's masses as preconditioner, Verlet list rebuilt as it goes
 The residual is the energy gradient g = -(net contact force); its Jacobian is K.  Convergence
 is force balance (-gran_ftol): max_i |g_i| < ftol * mean contact force, checked by our own
 test for every method, so all methods stop at the same accuracy.
@@ -42,6 +43,7 @@ METHODS = {
     # so np 1 and np 2 take the same path (bench/matrix_pc.py)
     "lm": ("lm", {"ksp_type": "cg", "pc_type": "pbjacobi"}),
     "fire": ("fire", {}),
+    "lbfgs": ("lbfgs", {}),
 }
 NEEDS_HESSIAN = {"newtontr", "newtontrdc", "newtonls", "ntr", "nls", "lm"}
 COMMON = {"ksp_max_it": "2000", "tao_ntr_ksp_rtol": "1e-8",
@@ -149,6 +151,9 @@ class Equilibrium:
         if self.kind == "fire":
             self.solver = Fire(self)
             return
+        if self.kind == "lbfgs":
+            self.solver = Lbfgs(self)
+            return
         if self.kind == "snes":
             s = PETSc.SNES().create(comm=comm)
             s.setOptionsPrefix(self.prefix)
@@ -174,7 +179,7 @@ class Equilibrium:
         if self.solver is None:
             self._create()
         K = self.system.K.mat
-        if self.method not in NEEDS_HESSIAN or self.kind in ("lm", "fire"):
+        if self.method not in NEEDS_HESSIAN or self.kind in ("lm", "fire", "lbfgs"):
             return
         if self.kind == "snes":
             # with -snes_mf_operator keep PETSc's matrix-free J; K preconditions it
@@ -237,7 +242,7 @@ class Equilibrium:
     def _solve_once(self) -> SolveResult:
         self.set_operators()
         X = self.system.X
-        if self.kind in ("lm", "fire"):
+        if self.kind in ("lm", "fire", "lbfgs"):
             ok, reason, its, lin = self.solver.solve()
         elif self.kind == "snes":
             self.solver.solve(None, X)
@@ -539,4 +544,107 @@ class Fire:
             # 846 times in 3,000 iterations, 546 now: 24 % of FIRE's time saved)
             if moved + 2.0 * dmax > 0.5 * sysm.margin:
                 sysm.rebuild()
+            it += 1
+
+
+class Lbfgs:
+    """L-BFGS on the energy (Nocedal 1980, two-loop recursion; Nocedal & Wright, Numerical
+    Optimization, 2006, Alg. 7.4) with a backtracking Armijo line search.
+
+    H0 = gamma diag(M)^-1 with the FIRE masses M (each particle's contact stiffness, at least
+    the force-weighted mean one) and gamma = s.y / y.M^-1 y: the same preconditioner as FIRE,
+    so rattler-like particles do not set the scale.  Unlike TAO's lmvm it rebuilds the Verlet
+    list as particles move (the memory lives on the owned rows, which a rebuild keeps), and
+    no particle moves more than 0.05 mean radii per step (the direction is scaled as a
+    whole, so it stays a descent direction).  Memory: -gran_lbfgs_m pairs.
+    """
+
+    MAX_MOVE, C1, BACKTRACKS = 0.05, 1e-4, 12
+
+    def __init__(self, eq):
+        self.eq = eq
+        self.m = gopt.get_int("gran_lbfgs_m")
+        self._fire = Fire(eq)
+
+    def getSolution(self):
+        return self.eq.system.X
+
+    def destroy(self):
+        pass
+
+    def _masses(self, ev):
+        ksum, kcnt = self.eq.system.part.sum_array(self._fire._kbar_terms(ev))
+        kbar = ksum / kcnt if kcnt > 0 else 1.0
+        return np.repeat(self._fire._masses(ev, kbar), 3, axis=1)
+
+    def solve(self):
+        eq, sysm = self.eq, self.eq.system
+        part = sysm.part
+        dot = lambda a, b: part.sum(float(np.vdot(a, b)))  # noqa: E731
+        dmax = self.MAX_MOVE * sysm.r_mean
+        mem = []          # (s, y, 1 / s.y), oldest first
+        it = 0
+        while True:
+            r = eq._reason(it)
+            if r != 0:
+                reason = {1: "CONVERGED_FORCE_BALANCE", -1: "DIVERGED_NAN",
+                          -2: "DIVERGED_MAX_IT"}[r]
+                return r == 1, reason, it, 0
+            if sysm.displacement_since_build() + dmax > 0.5 * sysm.margin:
+                sysm.rebuild()     # the trial points below stay inside the Verlet skin
+            ev = sysm.evaluate()
+            g = ev.grad.copy()
+            U = sysm.energy()
+            minv = 1.0 / self._masses(ev)
+            for attempt in (0, 1):
+                q = g.copy()
+                alphas = []
+                for s, y, rho in reversed(mem):
+                    a = rho * dot(s, q)
+                    q -= a * y
+                    alphas.append(a)
+                gamma = 1.0
+                if mem:
+                    s, y, rho = mem[-1]
+                    gamma = (1.0 / rho) / dot(y, minv * y)
+                d = gamma * minv * q
+                for (s, y, rho), a in zip(mem, reversed(alphas)):
+                    d += s * (a - rho * dot(y, d))
+                d = -d
+                gd = dot(g, d)
+                if gd < 0 or not mem:
+                    break
+                mem = []   # not a descent direction: forget the curvature pairs
+            big = part.max(float(np.sqrt(np.einsum("ij,ij->i", d, d)).max(initial=0.0)))
+            alpha = min(1.0, dmax / big) if big > 0 else 1.0
+            x = sysm.X.getArray()
+            x0 = x.copy()
+            del x
+            accepted = False
+            for _ in range(self.BACKTRACKS):
+                sysm.X.setArray(x0 + alpha * d.ravel())
+                evt = sysm.evaluate()
+                if evt.valid and evt.finite:
+                    dU = sysm.energy() - U
+                    if dU <= self.C1 * alpha * gd:
+                        accepted = True
+                    elif -alpha * gd < 1e-11 * abs(U) and evt.g_norm < ev.g_norm:
+                        # the energy change is at the round-off of U: judge by the forces
+                        accepted = True
+                if accepted:
+                    break
+                alpha *= 0.5
+            if not accepted:
+                sysm.X.setArray(x0)
+                if not mem:
+                    return False, "DIVERGED_LINE_SEARCH", it, 0
+                mem = []
+                it += 1
+                continue
+            s = alpha * d
+            y = evt.grad - g
+            sy = dot(s, y)
+            if sy > 0:
+                mem.append((s, y, 1.0 / sy))
+                del mem[:-self.m]
             it += 1

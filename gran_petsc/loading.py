@@ -78,6 +78,7 @@ class Compaction:
         self._lam_prev = None
         self.switched_at = None
         self.fallback = None
+        self.fire_first = gopt.get_str("gran_step_start") == "fire"
         if gopt.get_str("gran_fallback") == "fire" and solver.method != "fire":
             from gran_petsc.equilibrium import Equilibrium
 
@@ -96,16 +97,25 @@ class Compaction:
         return res
 
     def _solve_here(self):
-        """Primary method; if it fails, FIRE follows the rearrangement to within
+        """Hertz (-gran_step_start fire): FIRE to -gran_fallback_ftol, the method polishes.
+        Otherwise the primary method first; if it fails, FIRE follows the rearrangement to within
         -gran_fallback_ftol and the primary method polishes from there; if that fails too,
         FIRE converges to -gran_ftol (3x -gran_fallback_max_it) and the method checks."""
-        res = self._solve_with(self.solver)
+        nl = self.system.nonlocal_model
+        if self.fire_first and self.fallback is not None and (nl is None or not nl.active):
+            # Hertz: FIRE to -gran_fallback_ftol, then the method polishes; measured 2-3x
+            # faster than the method first over a 5,000-sphere study (bench/README.md), as
+            # LM crawls through the rearrangements of most steps before it converges
+            from gran_petsc.equilibrium import SolveResult
+
+            res = SolveResult(False, "fire first", 0, 0, float("nan"))
+        else:
+            res = self._solve_with(self.solver)
         if res.converged or self.fallback is None:
             return res
         # FIRE follows the rearrangement on the coupled forces (gamma_NL re-solved, warm, at
         # every iteration): with gamma_NL frozen it lands where the coupled residual is still
         # large and the method fails again (-gran_fallback_nonlocal frozen: the cheap variant)
-        nl = self.system.nonlocal_model
         frozen = gopt.get_str("gran_fallback_nonlocal") == "frozen"
         coupled = nl is not None and nl.active and not frozen
         self.system.nl_frozen = not coupled

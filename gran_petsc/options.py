@@ -14,7 +14,7 @@ from gran_petsc.scene import METHODS
 GRAN_OPTIONS = {
     "gran_method": ("lm", "equilibrium solver: lm (Levenberg-Marquardt trust region), "
                     "newtontr, newtontrdc, newtonls (SNES), ntr, nls (TAO, Steihaug CG), lmvm, "
-                    "bncg (TAO, gradient only), fire"),
+                    "bncg (TAO, gradient only), fire, lbfgs"),
     "gran_ftol": ("1e-6", "converged when the largest net force on a particle < ftol x mean "
                   "contact force"),
     "gran_max_it": ("1000", "Newton iterations per solve attempt"),
@@ -26,6 +26,9 @@ GRAN_OPTIONS = {
                        "equilibrium)"),
     "gran_fallback": ("fire", "when the method fails on a step: fire (FIRE follows the "
                       "rearrangement, then the method polishes) or none"),
+    "gran_step_start": ("fire", "how a Hertz load step starts: fire (FIRE to "
+                        "-gran_fallback_ftol, then the method polishes) or method (the method "
+                        "first, FIRE only when it fails); nonlocal steps start with the method"),
     "gran_fallback_ftol": ("1e-3", "force residual FIRE aims for before handing back"),
     "gran_fallback_max_it": ("20000", "FIRE iterations per fallback (3x when FIRE goes on to "
                              "-gran_ftol after a failed polish)"),
@@ -41,6 +44,7 @@ GRAN_OPTIONS = {
                            "layer, the bed follows by relaxing)"),
     "gran_fire_mass": ("stiffness", "FIRE masses: stiffness (each particle's contact "
                        "stiffness: FIRE preconditioned by diag K) or unit"),
+    "gran_lbfgs_m": ("10", "lbfgs: curvature pairs kept"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
     "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),
     "gran_stiffness": ("auto", "K of the Newton model: exact (paper's K, indefinite under "
@@ -76,9 +80,10 @@ CHECKS = {
     "gran_predictor": ("affine", "secant", "none"),
     "gran_jam_predictor": ("affine", "none"), "gran_fallback": ("fire", "none"),
     "gran_fallback_ftol": ("real", *POSITIVE), "gran_fallback_max_it": ("int", 1, False),
+    "gran_step_start": ("fire", "method"),
     "gran_fallback_nonlocal": ("coupled", "frozen"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
-    "gran_skin": ("real", *POSITIVE),
+    "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),
     "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),
     "gran_mat_type": ("auto", "aij", "baij"), "gran_monitor": "bool",
     "gran_lm_lambda0": ("real", *POSITIVE), "gran_lm_lambda_min": ("real", *POSITIVE),

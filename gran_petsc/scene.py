@@ -18,7 +18,8 @@ from pathlib import Path
 from gran_petsc.errors import UserError
 
 # equilibrium methods (gran_petsc.equilibrium.METHODS), named here for scenes and options
-METHODS = ("lm", "newtontr", "newtontrdc", "newtonls", "ntr", "nls", "lmvm", "bncg", "fire")
+METHODS = ("lm", "newtontr", "newtontrdc", "newtonls", "ntr", "nls", "lmvm", "bncg", "fire",
+           "lbfgs")
 
 # ---------------------------------------------------------------------------------------------
 # Value checkers: each returns the normalized value or raises ValueError("what is allowed").
@@ -220,7 +221,7 @@ SCHEMA: dict[str, list[tuple[str, object, object, str]]] = {
         ("method", choice(*METHODS), None,
          "Equilibrium solver (PETSc option -gran_method, default lm): lm (Levenberg-Marquardt "
          "trust region), SNES newtontr/newtontrdc/newtonls, TAO ntr/nls (Steihaug CG), "
-         "lmvm/bncg (gradient only), fire."),
+         "lmvm/bncg (gradient only), fire, lbfgs."),
         ("tolerance", positive, None, "Force balance: max |net force| on a particle / mean "
          "contact force (option -gran_ftol, default 1e-6)."),
         ("max_iterations", pos_int, None, "Newton iterations per attempt (-gran_max_it)."),

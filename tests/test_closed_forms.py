@@ -64,9 +64,11 @@ def test_sphere_between_plates_hertz(tmp_path, case):
         assert st["particles/x"][0, :2] == pytest.approx(c[:2], abs=1e-12)
 
 
-def test_simple_cubic_column_law(tmp_path):
+@pytest.mark.parametrize("method", ["lm", "lbfgs"])
+def test_simple_cubic_column_law(tmp_path, method):
     """4x4x4 simple cubic crystal in a box, top wall pushed down by delta: every contact
-    in a column carries P with 3 (P/nH_pp)^(2/3) + 2 (P/nH_pw)^(2/3) = delta."""
+    in a column carries P with 3 (P/nH_pp)^(2/3) + 2 (P/nH_pw)^(2/3) = delta.  The
+    default (lm, Hessian) and lbfgs (gradient only) reach it to the same tolerance."""
     E, nu, R, n = 1000.0, 0.3, 1.0, 4
     g = np.arange(n) * 2 * R + R
     X, Y, Z = np.meshgrid(g, g, g, indexing="ij")
@@ -83,7 +85,8 @@ steps = {steps}
 [solver]
 tolerance = 1e-10
 """ + planes_box([0, 0, 0], [L, L, L], moving=(5, [0, 0, -delta]))
-    out, _ = run_scene(tmp_path, scene, x, np.full(len(x), R))
+    out, _ = run_scene(tmp_path, scene, x, np.full(len(x), R),
+                       extra=("-gran_method", method, "-gran_max_it", "5000"))
     n_pp = E * np.sqrt(2 * R) / (3 * (1 - nu**2))
     n_pw = n_wall(E, nu, R)
     for k in range(1, steps + 1):
