@@ -7,7 +7,8 @@
         --stages fire:1e-3:20000,lm:1e-6:300,fire:1e-6:20000,lm:1e-6:300 --save s063.h5
 
 State: the jamming checkpoint (jamming.h5) of a paper-study run (--run, default the 40,000
-Hertz nu 0.35 run under bench/work/paper_study/), or a state written by --save (--load),
+Hertz nu 0.35 run under bench/work/paper_study/), or (--load) a state written by --save or a
+run's checkpoint.h5 (a converged load step),
 compressed affinely in z to --rho.  Each stage method:ftol:max_it (fire, lm, or any
 -gran_method) runs from where the previous one stopped; one line per stage (converged, reason,
 iterations, force residual, p_top, seconds).  At the end: how many particles carry a net force
@@ -52,7 +53,8 @@ def main():
     ap.add_argument("--run", type=Path, default=RUN, help="paper-study tag directory")
     ap.add_argument("--rho", type=float, required=True)
     ap.add_argument("--stages", required=True, help="method:ftol:max_it,...")
-    ap.add_argument("--load", type=Path, help="start from a --save file, not jamming.h5")
+    ap.add_argument("--load", type=Path, help="start from a --save file or a checkpoint.h5, "
+                    "not jamming.h5")
     ap.add_argument("--save", type=Path, help="write the final positions here")
     ap.add_argument("--csv", type=Path, default=common.RESULTS / "paper_study" /
                     "jamming_diag.csv")
@@ -65,8 +67,9 @@ def main():
     die = make_die(scene, bed)
     src = args.load or args.run / "run" / "jamming.h5"
     with h5py.File(src, "r") as f:
-        h0 = float(f.attrs["height"])
-        x = f["x"][...] if args.load else f["particles/x"][...]
+        # a --save file (x, height), jamming.h5 or a run's checkpoint.h5 (particles/x)
+        h0 = float(f.attrs["height"] if "height" in f.attrs else f.attrs["die_height"])
+        x = f["x"][...] if "x" in f else f["particles/x"][...]
     h = die.height_for(bed.solid_volume(), args.rho)
     x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * (h / h0)
     die = Die(die.radius, die.center, die.bottom, h)
