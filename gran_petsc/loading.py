@@ -103,9 +103,9 @@ class Compaction:
         FIRE converges to -gran_ftol (3x -gran_fallback_max_it) and the method checks."""
         nl = self.system.nonlocal_model
         if self.fire_first and self.fallback is not None and (nl is None or not nl.active):
-            # Hertz: FIRE to -gran_fallback_ftol, then the method polishes; measured 2-3x
-            # faster than the method first over a 5,000-sphere study (bench/README.md), as
-            # LM crawls through the rearrangements of most steps before it converges
+            # Hertz: FIRE to -gran_fallback_ftol, then the method polishes: 1.4x faster than
+            # the method first over a 5,000-sphere study's steps 1-44, 2.2x on a 40,000-sphere
+            # step (bench/README.md); LM crawls through the rearrangements of most steps
             from gran_petsc.equilibrium import SolveResult
 
             res = SolveResult(False, "fire first", 0, 0, float("nan"))
