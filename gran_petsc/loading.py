@@ -19,6 +19,7 @@ from petsc4py import PETSc
 
 from gran_petsc import observables
 from gran_petsc import options as gopt
+from gran_petsc.equilibrium import SolveResult
 from gran_petsc.errors import SolverFailure
 from gran_petsc.parallel import log
 
@@ -106,8 +107,6 @@ class Compaction:
             # Hertz: FIRE to -gran_fallback_ftol, then the method polishes: 1.4x faster than
             # the method first over a 5,000-sphere study's steps 1-44, 2.2x on a 40,000-sphere
             # step (bench/README.md); LM crawls through the rearrangements of most steps
-            from gran_petsc.equilibrium import SolveResult
-
             res = SolveResult(False, "fire first", 0, 0, float("nan"))
         else:
             res = self._solve_with(self.solver)
@@ -125,11 +124,19 @@ class Compaction:
             fb = self._fire(to_ftol=coupled)
         finally:
             self.system.nl_frozen = False
-        again = self._solve_with(self.solver)
+        hertz = nl is None or not nl.active
+        if fb.converged or not hertz:
+            again = self._solve_with(self.solver)
+        else:
+            # FIRE stopped short of -gran_fallback_ftol, still in the rearrangement, where
+            # LM crawls (40,000 spheres, from step 3's unrelaxed start: 1,000 iterations to a
+            # residual of 0.44, bench/README.md); FIRE goes on to the tolerance instead
+            again = SolveResult(False, "not polished (FIRE short of its tolerance)", 0, 0,
+                                fb.residual)
         its = res.iterations + fb.iterations
         lin = res.linear_iterations + again.linear_iterations
         reason = f"{res.reason}; fire {fb.reason}; {again.reason}"
-        if not again.converged and (nl is None or not nl.active):
+        if not again.converged and hertz:
             # right after jamming (5,000 spheres, rho 0.61) LM does not polish FIRE's 1e-3
             # state: each step sets off another rearrangement; FIRE goes all the way
             its += again.iterations

@@ -64,11 +64,19 @@ def test_sphere_between_plates_hertz(tmp_path, case):
         assert st["particles/x"][0, :2] == pytest.approx(c[:2], abs=1e-12)
 
 
-@pytest.mark.parametrize("method", ["lm", "lbfgs"])
-def test_simple_cubic_column_law(tmp_path, method):
+ROUTES = {
+    "default": (),                                   # FIRE to 1e-3, LM polishes
+    "method-first": ("-gran_step_start", "method"),  # LM, FIRE only if it fails
+    "fire-short": ("-gran_fallback_max_it", "10"),   # FIRE stops short: no polish, LM checks
+    "lbfgs": ("-gran_method", "lbfgs", "-gran_max_it", "5000"),
+}
+
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_simple_cubic_column_law(tmp_path, route):
     """4x4x4 simple cubic crystal in a box, top wall pushed down by delta: every contact
-    in a column carries P with 3 (P/nH_pp)^(2/3) + 2 (P/nH_pw)^(2/3) = delta.  The
-    default (lm, Hessian) and lbfgs (gradient only) reach it to the same tolerance."""
+    in a column carries P with 3 (P/nH_pp)^(2/3) + 2 (P/nH_pw)^(2/3) = delta.  Every
+    route through a load step lands on it to the same tolerance."""
     E, nu, R, n = 1000.0, 0.3, 1.0, 4
     g = np.arange(n) * 2 * R + R
     X, Y, Z = np.meshgrid(g, g, g, indexing="ij")
@@ -86,7 +94,7 @@ steps = {steps}
 tolerance = 1e-10
 """ + planes_box([0, 0, 0], [L, L, L], moving=(5, [0, 0, -delta]))
     out, _ = run_scene(tmp_path, scene, x, np.full(len(x), R),
-                       extra=("-gran_method", method, "-gran_max_it", "5000"))
+                       extra=ROUTES[route])
     n_pp = E * np.sqrt(2 * R) / (3 * (1 - nu**2))
     n_pw = n_wall(E, nu, R)
     for k in range(1, steps + 1):
