@@ -113,7 +113,7 @@ def main(argv=None):
               130: "interrupted (resume with the same command)"}.get(
         p.returncode, f"killed by signal {-p.returncode}" if p.returncode < 0
         else f"exit {p.returncode}")
-    if p.returncode not in (0, 130) and "gran-petsc: interrupted" in _tail(log):
+    if p.returncode == 1 and "gran-petsc: interrupted" in _tail(log):
         status = "interrupted (resume with the same command)"   # mpirun's own code is 1
     last = rows[-1] if rows else {}
     row = {"tag": tag, "n": args.n, "model": args.model, "nu": args.nu, "np": args.np_,
