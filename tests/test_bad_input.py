@@ -70,6 +70,8 @@ def test_unknown_command_line_option_and_help():
     ("-gran_jam_fire_max_it", "-5", "-gran_jam_fire_max_it '-5': expected an integer >= 1"),
     ("-gran_predictor", "foo", "expected one of affine, secant, none"),
     ("-gran_jam_predictor", "secant", "expected one of affine, none"),
+    ("-gran_step_start", "lm", "expected one of fire, method"),
+    ("-gran_lbfgs_m", "0", "-gran_lbfgs_m '0': expected an integer >= 1"),
     ("-gran_ftol", "0", "-gran_ftol '0': expected a finite number > 0"),
     ("-gran_skin", "nan", "-gran_skin 'nan': expected a finite number > 0"),
     ("-gran_metod", "lm", "unknown option -gran_metod; did you mean -gran_method?"),
