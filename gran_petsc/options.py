@@ -31,7 +31,7 @@ GRAN_OPTIONS = {
                         "first, FIRE only when it fails); nonlocal steps start with the method"),
     "gran_fallback_ftol": ("1e-3", "force residual FIRE aims for before handing back"),
     "gran_fallback_max_it": ("20000", "FIRE iterations per fallback (3x when FIRE goes on to "
-                             "-gran_ftol after a failed polish)"),
+                             "-gran_ftol: after a failed polish, or when it stopped short)"),
     "gran_fallback_nonlocal": ("coupled", "nonlocal: FIRE fallback on the coupled forces "
                                "(gamma_NL solved each iteration, FIRE converges to "
                                "-gran_ftol, 3x -gran_fallback_max_it iterations) or frozen "
