@@ -49,6 +49,8 @@ NEEDS_HESSIAN = {"newtontr", "newtontrdc", "newtonls", "ntr", "nls", "lm"}
 COMMON = {"ksp_max_it": "2000", "tao_ntr_ksp_rtol": "1e-8",
           "tao_nls_ksp_rtol": "1e-8", "tao_ntr_ksp_max_it": "2000", "tao_nls_ksp_max_it": "2000"}
 
+# our own solvers' reasons for the codes of Equilibrium._reason
+STOP_REASON = {1: "CONVERGED_FORCE_BALANCE", -1: "DIVERGED_NAN", -2: "DIVERGED_MAX_IT"}
 SNES_DIVERGED = {v: k for k, v in vars(PETSc.SNES.ConvergedReason).items()
                  if not k.startswith("_")}
 TAO_REASON = {v: k for k, v in vars(PETSc.TAO.Reason).items() if not k.startswith("_")}
@@ -357,9 +359,7 @@ class LevenbergMarquardt:
             while True:
                 r = eq._reason(it)
                 if r != 0:
-                    reason = {1: "CONVERGED_FORCE_BALANCE", -1: "DIVERGED_NAN",
-                              -2: "DIVERGED_MAX_IT"}[r]
-                    return r == 1, reason, it, lin
+                    return r == 1, STOP_REASON[r], it, lin
                 ev = sysm.evaluate(X)
                 g.setArray(ev.grad.ravel())
                 U = sysm.energy(X, frozen=True)
@@ -503,9 +503,7 @@ class Fire:
         while True:
             r = eq._reason(it)
             if r != 0:
-                reason = {1: "CONVERGED_FORCE_BALANCE", -1: "DIVERGED_NAN",
-                          -2: "DIVERGED_MAX_IT"}[r]
-                return r == 1, reason, it, 0
+                return r == 1, STOP_REASON[r], it, 0
             ev = sysm.evaluate()
             if self.mass == "stiffness":
                 m = self._masses(ev, kbar)
@@ -587,9 +585,7 @@ class Lbfgs:
         while True:
             r = eq._reason(it)
             if r != 0:
-                reason = {1: "CONVERGED_FORCE_BALANCE", -1: "DIVERGED_NAN",
-                          -2: "DIVERGED_MAX_IT"}[r]
-                return r == 1, reason, it, 0
+                return r == 1, STOP_REASON[r], it, 0
             if sysm.displacement_since_build() + dmax > 0.5 * sysm.margin:
                 sysm.rebuild()     # the trial points below stay inside the Verlet skin
             ev = sysm.evaluate()
