@@ -581,6 +581,7 @@ class Lbfgs:
         dot = lambda a, b: part.sum(float(np.vdot(a, b)))  # noqa: E731
         dmax = self.MAX_MOVE * sysm.r_mean
         mem = []          # (s, y, 1 / s.y), oldest first
+        U = None          # energy at X, carried over from the accepted trial point
         it = 0
         while True:
             r = eq._reason(it)
@@ -590,7 +591,8 @@ class Lbfgs:
                 sysm.rebuild()     # the trial points below stay inside the Verlet skin
             ev = sysm.evaluate()
             g = ev.grad.copy()
-            U = sysm.energy()
+            if U is None:
+                U = sysm.energy()
             minv = 1.0 / self._masses(ev)
             for attempt in (0, 1):
                 q = g.copy()
@@ -621,7 +623,8 @@ class Lbfgs:
                 sysm.X.setArray(x0 + alpha * d.ravel())
                 evt = sysm.evaluate()
                 if evt.valid and evt.finite:
-                    dU = sysm.energy() - U
+                    U_t = sysm.energy()
+                    dU = U_t - U
                     if dU <= self.C1 * alpha * gd:
                         accepted = True
                     elif -alpha * gd < 1e-11 * abs(U) and evt.g_norm < ev.g_norm:
@@ -637,6 +640,7 @@ class Lbfgs:
                 mem = []
                 it += 1
                 continue
+            U = U_t
             s = alpha * d
             y = evt.grad - g
             sy = dot(s, y)
