@@ -62,10 +62,12 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
     """Jam the bed; ``solver`` (the run's method) polishes the jammed state, FIRE approaches.
     checkpoint(state, X, X_loose) is called before each punch step; start = (state, x,
     x_loose) (owned rows) resumes the approach where such a call left it."""
+    from gran_petsc.cascade import Cascade
     from gran_petsc.equilibrium import Equilibrium
 
     t0 = time.perf_counter()
     final_solver = solver
+    cascade = Cascade(system, solver, fallback="fire")
     fire = Equilibrium(system, method="fire")
     fire.max_it = gopt.get_int("gran_jam_fire_max_it")
     E = sum(m.E for m in system.materials) / len(system.materials)
@@ -93,25 +95,12 @@ def jam(system, solver, die, jam_spec, solid_volume, log=log, checkpoint=None,
         return res, p_top
 
     def polish(height):
-        """The jammed state to the full tolerance: the run's method; if it fails, FIRE all the
-        way to the tolerance and the method again (as in a load step, loading.Compaction).
-        Unconverged, it leaves the better of FIRE's and the method's states (a push starts
-        from it: at 40,000 spheres LM can end far above FIRE's residual)."""
+        """The jammed state to the full tolerance, solved as a load step is (cascade.Cascade:
+        Hertz FIRE first, the method polishes, FIRE on to the tolerance when needed).
+        Unconverged, it leaves the lower residual of FIRE's and the method's states (a push
+        starts from it)."""
         final_solver.reset()   # depends only on its start: a resumed jamming is the same
-        res, p = relax(height, final_solver)
-        if not res.converged:
-            saved.copy(system.X)          # back to the state polish started from
-            full = Equilibrium(system, method="fire")
-            full.ftol, full.max_it = final_solver.ftol, 3 * fire.max_it
-            res_f, p_f = relax(height, full)
-            x_fire = system.X.copy()
-            res, p = relax(height, final_solver)
-            if not res.converged and res_f.residual < res.residual:
-                x_fire.copy(system.X)
-                system.rebuild()
-                res, p = res_f, p_f
-            x_fire.destroy()
-        return res, p
+        return relax(height, cascade)
 
     def solve_jammed(height, critical, pushed=0):
         """polish(); a critical jammed state that does not converge goes R/4 further

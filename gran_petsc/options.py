@@ -36,9 +36,10 @@ GRAN_OPTIONS = {
                                "(gamma_NL solved each iteration, FIRE converges to "
                                "-gran_ftol, 3x -gran_fallback_max_it iterations) or frozen "
                                "(gamma_NL fixed, to -gran_fallback_ftol)"),
-    "gran_jam_fire_max_it": ("20000", "jamming: FIRE iterations per relaxation (3x for the "
-                             "jammed state solved in full); a relaxation that needs more is "
-                             "decided by its pressure (README, Jamming)"),
+    "gran_jam_fire_max_it": ("20000", "jamming: FIRE iterations per relaxation of the "
+                             "approach; a relaxation that needs more is decided by its "
+                             "pressure (README, Jamming); the jammed state is solved as a "
+                             "load step is"),
     "gran_jam_predictor": ("affine", "jamming: start of each punch step: affine (scale "
                            "positions with the punch gap) or none (the punch pushes the top "
                            "layer, the bed follows by relaxing)"),

@@ -141,11 +141,12 @@ def test_killed_during_the_pushes_resumes_there(tmp_path):
     """The jammed state solved in full may not converge; the punch then pushes R/4 further,
     each push solved in full (at 40,000 spheres ~10 min each).  Killed during the second push,
     --resume goes on with that push, not from the last approach step.  LM held to 3
-    iterations and a tiny FIRE budget make every push of this 64-sphere bed fail, so both
-    runs end in the same clean failure after six pushes."""
+    iterations and tiny FIRE budgets (approach and polish) make every push of this 64-sphere
+    bed fail, so both runs end in the same clean failure after six pushes."""
     scene = JAM_SCENE.replace("[die]", "[jamming]\npressure = 0.05\n[die]")
     (tmp_path / "s.toml").write_text(scene)
-    opts = ["-gran_jam_fire_max_it", "100", "-gran_max_it", "3"]
+    opts = ["-gran_jam_fire_max_it", "100", "-gran_fallback_max_it", "10",
+            "-gran_max_it", "3"]
     ref = gran("run", tmp_path / "s.toml", "--out", tmp_path / "ref", *opts, check=False)
     assert ref.returncode == 3 and "did not converge" in ref.stderr
     assert json.loads((tmp_path / "ref" / "run.json").read_text())["status"] == "failed"

@@ -1,0 +1,115 @@
+"""One equilibrium at fixed walls: the run's method and the FIRE fallback, in which order.
+
+Used by every full solve: each load step (loading.Compaction) and the jammed state
+(jamming.jam).  Hertz (-gran_step_start fire): FIRE to -gran_fallback_ftol, the method
+polishes.  Otherwise the method first; if it fails, FIRE follows the rearrangement to within
+-gran_fallback_ftol and the method polishes from there.  If that fails too, FIRE converges
+to -gran_ftol (3x -gran_fallback_max_it) and the method checks.
+"""
+
+from __future__ import annotations
+
+from gran_petsc import options as gopt
+from gran_petsc.equilibrium import Equilibrium, SolveResult
+
+
+class Cascade:
+    def __init__(self, system, solver, fallback=None):
+        """fallback: "fire" or "none"; default -gran_fallback (the jamming always has FIRE)."""
+        self.system, self.solver = system, solver
+        self.max_rebuilds = 50
+        self.fallback = None
+        self.fire_first = gopt.get_str("gran_step_start") == "fire"
+        fallback = fallback or gopt.get_str("gran_fallback")
+        if fallback == "fire" and solver.method != "fire":
+            self.fallback = Equilibrium(system, method="fire")
+            self.fallback.ftol = max(solver.ftol, gopt.get_real("gran_fallback_ftol"))
+            self.fallback.max_it = gopt.get_int("gran_fallback_max_it")
+
+    def solve_with(self, solver):
+        """Solve; when the solver stalls at the edge of the Verlet skin, rebuild and go on."""
+        for _ in range(self.max_rebuilds):
+            res = solver.solve()
+            if res.converged or self.system.displacement_since_build() < 0.25 * self.system.margin:
+                return res
+            self.system.rebuild()
+        return res
+
+    def solve(self) -> SolveResult:
+        nl = self.system.nonlocal_model
+        hertz = nl is None or not nl.active
+        if self.fire_first and self.fallback is not None and hertz:
+            # Hertz: FIRE to -gran_fallback_ftol, then the method polishes: 1.4x faster than
+            # the method first over a 5,000-sphere study's steps 1-44, 2.2x on a 40,000-sphere
+            # step (bench/README.md); LM crawls through the rearrangements of most steps
+            res = SolveResult(False, "fire first", 0, 0, float("nan"))
+        else:
+            res = self.solve_with(self.solver)
+        if res.converged or self.fallback is None:
+            return res
+        # FIRE follows the rearrangement on the coupled forces (gamma_NL re-solved, warm, at
+        # every iteration): with gamma_NL frozen it lands where the coupled residual is still
+        # large and the method fails again (-gran_fallback_nonlocal frozen: the cheap variant)
+        frozen = gopt.get_str("gran_fallback_nonlocal") == "frozen"
+        coupled = not hertz and not frozen
+        self.system.nl_frozen = not coupled
+        try:
+            # near a rearrangement the coupled Newton step fails even from a residual of
+            # 1e-3 (bench/README.md): FIRE converges all the way, the method only checks
+            fb = self._fire(to_ftol=coupled)
+        finally:
+            self.system.nl_frozen = False
+        if fb.converged or not hertz:
+            again = self.solve_with(self.solver)
+        else:
+            # FIRE stopped short of -gran_fallback_ftol, still in the rearrangement, where
+            # LM crawls (40,000 spheres, from step 3's unrelaxed start: 1,000 iterations to a
+            # residual of 0.44, bench/README.md); FIRE goes on to the tolerance instead
+            again = SolveResult(False, "not polished (FIRE short of its tolerance)", 0, 0,
+                                fb.residual)
+        its = res.iterations + fb.iterations
+        lin = res.linear_iterations + again.linear_iterations
+        reason = f"{res.reason}; fire {fb.reason}; {again.reason}"
+        if not again.converged and hertz:
+            # right after jamming (5,000 spheres, rho 0.61) LM does not polish FIRE's 1e-3
+            # state: each step sets off another rearrangement; FIRE goes all the way
+            its += again.iterations
+            fb2 = self._fire(to_ftol=True)
+            its += fb2.iterations
+            again = self._check(fb2)
+            lin += again.linear_iterations
+            reason = f"{reason}; fire to ftol {fb2.reason}; {again.reason}"
+        again.iterations += its
+        again.linear_iterations = lin
+        if not again.converged:
+            again.reason = reason
+        return again
+
+    def _check(self, fb):
+        """The method from FIRE's state; unconverged, the lower residual of the two stays
+        (a jammed state pushed further starts from it: at 40,000 spheres LM can end far
+        above FIRE's residual)."""
+        if fb.converged:
+            return self.solve_with(self.solver)
+        x_fire = self.system.X.copy()
+        try:
+            res = self.solve_with(self.solver)
+            if not res.converged and fb.residual < res.residual:
+                x_fire.copy(self.system.X)
+                self.system.rebuild()
+                res.residual = fb.residual
+        finally:
+            x_fire.destroy()
+        return res
+
+    def _fire(self, to_ftol):
+        """The FIRE fallback: to -gran_fallback_ftol, or (to_ftol) all the way to the
+        method's tolerance with 3x the iterations."""
+        fb = self.fallback
+        saved = fb.ftol, fb.max_it
+        if to_ftol:
+            fb.ftol, fb.max_it = self.solver.ftol, 3 * fb.max_it
+        try:
+            return self.solve_with(fb)
+        finally:
+            fb.ftol, fb.max_it = saved
