@@ -9,8 +9,11 @@ to -gran_ftol (3x -gran_fallback_max_it) and the method checks.
 
 from __future__ import annotations
 
+import time
+
 from gran_petsc import options as gopt
 from gran_petsc.equilibrium import Equilibrium, SolveResult
+from gran_petsc.parallel import log
 
 
 class Cascade:
@@ -25,17 +28,33 @@ class Cascade:
             self.fallback = Equilibrium(system, method="fire")
             self.fallback.ftol = max(solver.ftol, gopt.get_real("gran_fallback_ftol"))
             self.fallback.max_it = gopt.get_int("gran_fallback_max_it")
+        self.log_stages = gopt.get_bool("gran_log_stages")
+        self.stages = []   # (method, ftol, iterations, seconds, converged) of the last solve
 
     def solve_with(self, solver):
         """Solve; when the solver stalls at the edge of the Verlet skin, rebuild and go on."""
+        t, its = time.perf_counter(), 0
         for _ in range(self.max_rebuilds):
             res = solver.solve()
+            its += res.iterations
             if res.converged or self.system.displacement_since_build() < 0.25 * self.system.margin:
-                return res
+                break
             self.system.rebuild()
+        self.stages.append((solver.method, solver.ftol, its, time.perf_counter() - t,
+                            res.converged))
+        res.iterations = its
         return res
 
     def solve(self) -> SolveResult:
+        self.stages = []
+        res = self._solve()
+        if self.log_stages:
+            log("  stages: " + "; ".join(
+                f"{m} to {f:g}: {n} its {s:.1f} s{'' if ok else ' (not converged)'}"
+                for m, f, n, s, ok in self.stages))
+        return res
+
+    def _solve(self) -> SolveResult:
         nl = self.system.nonlocal_model
         hertz = nl is None or not nl.active
         if self.fire_first and self.fallback is not None and hertz:

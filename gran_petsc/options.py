@@ -55,6 +55,8 @@ GRAN_OPTIONS = {
                       "time, faster products), aij (block size 3; GAMG and hypre need it), or auto "
                       "(baij unless a -*pc_type asks for a preconditioner BAIJ lacks)"),
     "gran_monitor": (None, "print the force-balance residual at every Newton iteration"),
+    "gran_log_stages": (None, "print, after each full solve (load step, jammed state), the "
+                        "iterations and seconds of each stage (FIRE, the method)"),
     "gran_lm_lambda0": ("1e-3", "lm: initial damping lambda"),
     "gran_lm_lambda_min": ("1e-12", "lm: smallest damping"),
     "gran_lm_merit": ("energy", "lm: acceptance merit, energy (with gamma_NL frozen) or "
@@ -87,6 +89,7 @@ CHECKS = {
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),
     "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),
     "gran_mat_type": ("auto", "aij", "baij"), "gran_monitor": "bool",
+    "gran_log_stages": "bool",
     "gran_lm_lambda0": ("real", *POSITIVE), "gran_lm_lambda_min": ("real", *POSITIVE),
     "gran_lm_merit": ("energy", "residual"), "gran_lm_debug": "bool",
     "gran_nl_max_outer": ("int", 1, False), "gran_nl_max_it": ("int", 1, False),

@@ -93,8 +93,17 @@ steps = {steps}
 [solver]
 tolerance = 1e-10
 """ + planes_box([0, 0, 0], [L, L, L], moving=(5, [0, 0, -delta]))
-    out, _ = run_scene(tmp_path, scene, x, np.full(len(x), R),
-                       extra=ROUTES[route])
+    out, p = run_scene(tmp_path, scene, x, np.full(len(x), R),
+                       extra=(*ROUTES[route], "-gran_log_stages"))
+    # the stage log accounts for every iteration of a step, in the route's order
+    stages = [ln for ln in p.stdout.splitlines() if ln.startswith("  stages: ")]
+    rows = read_summary(out)                 # step 0 is solved too
+    assert len(stages) == len(rows) == steps + 1
+    first = "lm to 1e-10" if route == "method-first" else "fire to 0.001"
+    for line, row in zip(stages, rows):
+        parts = line[len("  stages: "):].split("; ")
+        assert parts[0].startswith(first + ":")
+        assert sum(int(s.split(": ")[1].split()[0]) for s in parts) == int(row["newton_its"])
     n_pp = E * np.sqrt(2 * R) / (3 * (1 - nu**2))
     n_pw = n_wall(E, nu, R)
     for k in range(1, steps + 1):
