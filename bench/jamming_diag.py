@@ -67,8 +67,13 @@ def main():
     die = make_die(scene, bed)
     src = args.load or args.run / "run" / "jamming.h5"
     with h5py.File(src, "r") as f:
-        # a --save file (x, height), jamming.h5 or a run's checkpoint.h5 (particles/x)
-        h0 = float(f.attrs["height"] if "height" in f.attrs else f.attrs["die_height"])
+        # a --save file or jamming.h5 (x, height), or a run's checkpoint.h5 (particles/x at
+        # the step's rho; its die_height is the path's start, the jammed height, not the
+        # step's: compressing from it, before 2026-12-15 07:15, overcompressed the bed)
+        if "height" in f.attrs:
+            h0 = float(f.attrs["height"])
+        else:
+            h0 = die.height_for(bed.solid_volume(), float(f.attrs["rho"]))
         x = f["x"][...] if "x" in f else f["particles/x"][...]
     h = die.height_for(bed.solid_volume(), args.rho)
     x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * (h / h0)
@@ -90,7 +95,8 @@ def main():
         log(f"rho {args.rho} {spec}: {res.reason} its {res.iterations} lin "
             f"{res.linear_iterations} residual {res.residual:.3e} p_top {p:.4f} MPa "
             f"{sec:.1f} s")
-        rows.append({"date": time.strftime("%Y-%m-%dT%H:%M:%S"), "source": str(src), "rho": args.rho, "np": comm.size, "stage": spec,
+        rows.append({"date": time.strftime("%Y-%m-%dT%H:%M:%S"), "source": str(src),
+                     "rho": args.rho, "np": comm.size, "stage": spec,
                      "converged": int(res.converged), "reason": res.reason,
                      "iterations": res.iterations, "linear_iterations": res.linear_iterations,
                      "residual": res.residual, "p_top": p, "seconds": sec,

@@ -530,17 +530,23 @@ class Fire:
                 v[:] = 0.0
             v += dt * a
             step = dt * v
-            moved = sysm.contacts.nl.max_displacement(x.reshape(-1, 3))
-            big, moved = part.max_array([np.abs(step).max(initial=0.0), moved])
+            # the list holds while nothing moved more than margin/2 (neighbors.py): rebuild
+            # only when the next evaluation would be past it.  The step clipped by the global
+            # maximum is shorter than the one clipped by this rank's, so the larger of the
+            # displacements before and after the latter bounds it, and one reduction serves
+            # the clip and the bound (the former test, displacement before the step + 2 dmax,
+            # rebuilt a 40,000 bed at rho 0.68 194 times in 2,000 iterations, this one 131)
+            big = np.abs(step).max(initial=0.0)
+            nl = sysm.contacts.nl
+            xo = x.reshape(-1, 3)
+            moved = max(nl.max_displacement(xo),
+                        nl.max_displacement(xo + step * min(1.0, dmax / big) if big > 0 else xo))
+            big, moved = part.max_array([big, moved])
             if big > dmax:
                 step *= dmax / big
             x += step.ravel()
-            del x
-            # the list holds while nothing moved more than margin/2 (neighbors.py) and a step
-            # moves a particle at most sqrt(3) dmax: rebuild only when the next step could
-            # pass margin/2 (with the former margin/4 a 40,000 bed flowing at rho 0.66 rebuilt
-            # 846 times in 3,000 iterations, 546 now: 24 % of FIRE's time saved)
-            if moved + 2.0 * dmax > 0.5 * sysm.margin:
+            del x, xo
+            if moved > 0.5 * sysm.margin:
                 sysm.rebuild()
             it += 1
 

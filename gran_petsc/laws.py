@@ -22,8 +22,9 @@ def hertz_constant(E1, nu1, R1, E2=np.inf, nu2=0.0, R2=np.inf):
 
 def hertz(nH, delta):
     """P = nH delta_+^(3/2), dP/ddelta = 3/2 nH delta_+^(1/2)."""
-    root = np.sqrt(np.maximum(delta, 0.0))
-    return nH * delta.clip(min=0.0) * root, 1.5 * nH * root
+    pos = np.maximum(delta, 0.0)
+    root = np.sqrt(pos)
+    return nH * pos * root, 1.5 * nH * root
 
 
 def contact_radius(r_star, delta):
