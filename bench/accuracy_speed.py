@@ -17,9 +17,9 @@ bottom 0, height 2.100134408602151, E 7000, nu 0.35, max_overlap 0.5.
                  (bench/paper_study.py --n 5000 --nu 0.35) -> +0.01 in 3 steps.
 Each configuration is one `gran-petsc run` with PETSc options on the command line (np 1 by
 default, `timeout` per run).  The reference is the same window at -gran_ftol 1e-10 (lm with
-its default linear solver; nonlocal: also nonlocal_tol 1e-12).  Errors at the last step: relative error of
-the punch pressure p_top, absolute error of Z (bulk), KS distance and L1 histogram distance
-of the particle-particle f-bar distributions (results.h5 contacts/fbar).  Time = sum of the
+its default linear solver; nonlocal: also nonlocal_tol 1e-12).  Errors at the last step:
+relative error of the punch pressure p_top, absolute error of Z (bulk), KS distance and L1
+histogram distance of the particle-particle f-bar distributions (results.h5 contacts/fbar).  Time = sum of the
 per-step `seconds` in summary.csv (solver time; process start-up not included; wall_s also
 recorded).  Caveat: near jamming the equilibrium is not unique, so a method can converge
 tightly to a different equilibrium than the reference; that shows up as "error" too.

@@ -147,8 +147,9 @@ def main():
             out[f"{model}_load1"] = res["load1_after"]
             out[f"{model}_command"] = res["cmd"]
         out["time_saved_by_auto_s"] = out["nonlocal_seconds_common"] - out["auto_seconds_common"]
-        out["time_saved_by_auto_frac"] = (out["time_saved_by_auto_s"] / out["nonlocal_seconds_common"]
-                                          if out["nonlocal_seconds_common"] else float("nan"))
+        base = out["nonlocal_seconds_common"]
+        out["time_saved_by_auto_frac"] = (out["time_saved_by_auto_s"] / base
+                                          if base else float("nan"))
         summ.append(out)
         fig, axs = plt.subplots(1, 3, figsize=(14, 4))
         for model, st in (("hertz", "-"), ("nonlocal", "--"), ("auto", ":")):

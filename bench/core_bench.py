@@ -383,7 +383,8 @@ def fit_scaling(rows, out_png):
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     for key, lab in (("rebuild_s", "contact detection (rebuild)"),
                      ("evaluate_s", "contact evaluation"), ("assemble_s", "assembly"),
-                     ("ksp_s", "KSP solve (CG+Jacobi, 1e-6)"), ("ksp_per_it_s", "per KSP iteration"),
+                     ("ksp_s", "KSP solve (CG+Jacobi, 1e-6)"),
+                     ("ksp_per_it_s", "per KSP iteration"),
                      ("iteration_s", "eval+assembly+KSP")):
         pts = [(r["n"], r[key]) for r in rows if key in r and r[key] == r[key]]
         if len(pts) < 2:

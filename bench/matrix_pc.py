@@ -96,7 +96,8 @@ def main(argv=None):
             row[f"{ev}_count"], row[f"{ev}_s"] = cnt, t
         rows.append(row)
         print(f"{name:14s} rc {res['rc']}  {step_s:7.1f} s in steps  {its:5d} its  "
-              f"{row['ms_per_it']} ms/it (LM+FIRE)  {row['GranAssembly_count']} LM its  KSP {row['KSPSolve_s']:.1f} s  assembly "
+              f"{row['ms_per_it']} ms/it (LM+FIRE)  {row['GranAssembly_count']} LM its  "
+              f"KSP {row['KSPSolve_s']:.1f} s  assembly "
               f"{row['GranAssembly_s']:.1f} s  detection {row['GranContactDetect_s']:.1f} s",
               flush=True)
     common.write_csv(OUT / "matrix_pc.csv", rows, command=shlex.join(["bench/matrix_pc.py",

@@ -18,8 +18,8 @@ next to the paper's numbers (physics.md) into the run's report/ folder, once wit
 fitted (the paper's way) and once with rho_c fixed at the measured jamming point (step 0,
 `postprocess --rho-c start`; files *_rhoc_start.*); --report-only redoes just that.  This
 script writes bench/results/paper_study/<tag>/: the scene, the full log, summary.csv, the
-postprocess summary.md and its fit tables, and runs.csv (one row per invocation: wall time, steps done,
-final rho, status), each CSV headed by the command, machine, date and commit.
+postprocess summary.md and its fit tables, and runs.csv (one row per invocation: wall time,
+steps done, final rho, status), each CSV headed by the command, machine, date and commit.
 """
 
 from __future__ import annotations

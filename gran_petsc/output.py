@@ -295,7 +295,8 @@ class ResultWriter:
         gnlw = np.zeros(len(c.wp)) if gnl_pw is None else gnl_pw
         r = c.r
         n_pp, n_pw = s.n[pp], s.nw[pw]
-        point_pp = ev.x[c.b[pp]] + n_pp * (s.d[pp] * r[c.b[pp]] / (r[c.a[pp]] + r[c.b[pp]]))[:, None]
+        rb = r[c.b[pp]]
+        point_pp = ev.x[c.b[pp]] + n_pp * (s.d[pp] * rb / (r[c.a[pp]] + rb))[:, None]
         point_pw = ev.x[c.wp[pw]] - n_pw * (r[c.wp[pw]] - s.gamma_w[pw])[:, None]
         sums = part.sum_array([s.P[pp].sum(), pp.sum(), s.Pw[pw].sum(), pw.sum()])
         mean_pp = sums[0] / sums[1] if sums[1] else 1.0

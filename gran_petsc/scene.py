@@ -300,7 +300,8 @@ def _check_table(where, data, spec):
             try:
                 out[key] = check(data[key])
             except ValueError as e:
-                raise UserError(f"{where}: {key} = {data[key]!r} is invalid; expected {e}") from None
+                raise UserError(
+                    f"{where}: {key} = {data[key]!r} is invalid; expected {e}") from None
         elif default is REQUIRED:
             raise UserError(f"{where}: missing required key {key!r}")
         else:

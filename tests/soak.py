@@ -32,7 +32,8 @@ def random_scene(rng: random.Random):
     radius = 0.1
     die = radius * rng.uniform(3.0, 5.0)
     dist = rng.choice(["mono", "mono", "uniform", "lognormal"])
-    spread = {"mono": 0.0, "uniform": rng.uniform(0.05, 0.3), "lognormal": rng.uniform(0.05, 0.2)}[dist]
+    spread = {"mono": 0.0, "uniform": rng.uniform(0.05, 0.3),
+              "lognormal": rng.uniform(0.05, 0.2)}[dist]
     nu = rng.choice([0.2, 0.3, 0.35, 0.4, 0.45, 0.49])
     steps = rng.randint(2, 8)
     final = rng.uniform(0.62, 0.85)
@@ -104,7 +105,8 @@ def one(run_dir: Path, text: str, np_: int, timeout: int):
             rows = list(csv.DictReader(fh))
         if rows:
             check_balance(run_dir / "out")
-    return ("failed cleanly" if clean else f"BAD EXIT {p.returncode}"), dt, (lines or [err[-300:]])[-1]
+    verdict = "failed cleanly" if clean else f"BAD EXIT {p.returncode}"
+    return verdict, dt, (lines or [err[-300:]])[-1]
 
 
 def _write(out, rows, counts, planned):

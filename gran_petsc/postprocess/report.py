@@ -611,7 +611,8 @@ def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds):
     # 3. pressures
     L.append("## 3. Punch and die-wall pressures (paper Fig. 5)\n")
     L.append("Eq. 6, σ = K_H(ρ − ρc)^β_H + K_NL(ρ − ρc)^β_NL, least squares on σ (MPa) over "
-             "the summary.csv rows with ρ > ρc; ρc of the run's Eq. 3 (fitted, or fixed by --rho-c). Hertz runs "
+             "the summary.csv rows with ρ > ρc; ρc of the run's Eq. 3 (fitted, or fixed by "
+             "--rho-c). Hertz runs "
              "fit K_H, β_H; nonlocal runs fit K_NL, β_NL with K_H, β_H fixed from the Hertz "
              "run. Eq. 7: K_H = E/(2π(1 − ν²)), β_H = 3/2.\n")
     for an in analyses:
