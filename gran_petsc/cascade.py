@@ -1,10 +1,12 @@
 """One equilibrium at fixed walls: the run's method and the FIRE fallback, in which order.
 
 Used by every full solve: each load step (loading.Compaction) and the jammed state
-(jamming.jam).  Hertz (-gran_step_start fire): FIRE to -gran_fallback_ftol, the method
-polishes.  Otherwise the method first; if it fails, FIRE follows the rearrangement to within
--gran_fallback_ftol and the method polishes from there.  If that fails too, FIRE converges
-to -gran_ftol (3x -gran_fallback_max_it) and the method checks.
+(jamming.jam).  Hertz (-gran_step_start fire): FIRE to -gran_fallback_ftol, then the method
+polishes with at most -gran_polish_max_it iterations (default 0: FIRE from rest goes on to
+-gran_ftol, the method checks).  Otherwise the method first; if it fails, FIRE follows the
+rearrangement to within -gran_fallback_ftol and the method polishes from there (Hertz: with
+that budget).  If the polish fails, FIRE converges to -gran_ftol (3x -gran_fallback_max_it)
+and the method checks.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ class Cascade:
         self.max_rebuilds = 50
         self.fallback = None
         self.fire_first = gopt.get_str("gran_step_start") == "fire"
+        self.polish_max_it = gopt.get_int("gran_polish_max_it")
         fallback = fallback or gopt.get_str("gran_fallback")
         if fallback == "fire" and solver.method != "fire":
             self.fallback = Equilibrium(system, method="fire")
@@ -78,14 +81,25 @@ class Cascade:
             fb = self._fire(to_ftol=coupled)
         finally:
             self.system.nl_frozen = False
-        if fb.converged or not hertz:
+        if not hertz:
             again = self.solve_with(self.solver)
+        elif fb.converged and self.polish_max_it > 0:
+            # -gran_polish_max_it > 0: LM polishes a settled state in a few iterations but
+            # crawls for hundreds through a rearrangement; the budget tells them apart
+            saved = self.solver.max_it
+            self.solver.max_it = min(saved, self.polish_max_it)
+            try:
+                again = self.solve_with(self.solver)
+            finally:
+                self.solver.max_it = saved
         else:
-            # FIRE stopped short of -gran_fallback_ftol, still in the rearrangement, where
-            # LM crawls (40,000 spheres, from step 3's unrelaxed start: 1,000 iterations to a
-            # residual of 0.44, bench/README.md); FIRE goes on to the tolerance instead
-            again = SolveResult(False, "not polished (FIRE short of its tolerance)", 0, 0,
-                                fb.residual)
+            # FIRE from rest goes on to the tolerance, the method checks: when FIRE stopped
+            # short of -gran_fallback_ftol, still in the rearrangement, where LM crawls, and
+            # by default (-gran_polish_max_it 0) also from 1e-3: the whole 5,000-sphere study
+            # 7 % faster than LM polishing (with or without a budget of 50), 2x per polish at
+            # 40,000 even where LM needs only ~30 iterations (bench/README.md, "The polish")
+            again = SolveResult(False, "polish by FIRE" if fb.converged else
+                                "not polished (FIRE short of its tolerance)", 0, 0, fb.residual)
         its = res.iterations + fb.iterations
         lin = res.linear_iterations + again.linear_iterations
         reason = f"{res.reason}; fire {fb.reason}; {again.reason}"

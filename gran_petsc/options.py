@@ -27,8 +27,13 @@ GRAN_OPTIONS = {
     "gran_fallback": ("fire", "when the method fails on a step: fire (FIRE follows the "
                       "rearrangement, then the method polishes) or none"),
     "gran_step_start": ("fire", "how a Hertz load step starts: fire (FIRE to "
-                        "-gran_fallback_ftol, then the method polishes) or method (the method "
-                        "first, FIRE only when it fails); nonlocal steps start with the method"),
+                        "-gran_fallback_ftol, then the method polishes: -gran_polish_max_it) "
+                        "or method (the method first, FIRE only when it fails); nonlocal steps "
+                        "start with the method"),
+    "gran_polish_max_it": ("0", "Hertz, once FIRE reached -gran_fallback_ftol: the method "
+                           "polishes with at most this many iterations; if that is not enough "
+                           "(a crawl through a rearrangement), or with 0, FIRE from rest goes "
+                           "on to -gran_ftol and the method checks"),
     "gran_fallback_ftol": ("1e-3", "force residual FIRE aims for before handing back"),
     "gran_fallback_max_it": ("20000", "FIRE iterations per fallback (3x when FIRE goes on to "
                              "-gran_ftol: after a failed polish, or when it stopped short)"),
@@ -83,7 +88,7 @@ CHECKS = {
     "gran_predictor": ("affine", "secant", "none"),
     "gran_jam_predictor": ("affine", "none"), "gran_fallback": ("fire", "none"),
     "gran_fallback_ftol": ("real", *POSITIVE), "gran_fallback_max_it": ("int", 1, False),
-    "gran_step_start": ("fire", "method"),
+    "gran_step_start": ("fire", "method"), "gran_polish_max_it": ("int", *NONNEG),
     "gran_fallback_nonlocal": ("coupled", "frozen"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),

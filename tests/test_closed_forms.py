@@ -65,7 +65,8 @@ def test_sphere_between_plates_hertz(tmp_path, case):
 
 
 ROUTES = {
-    "default": (),                                   # FIRE to 1e-3, LM polishes
+    "default": (),                                   # FIRE to 1e-3, FIRE to 1e-10, LM checks
+    "lm-polish": ("-gran_polish_max_it", "50"),      # FIRE to 1e-3, LM polishes
     "method-first": ("-gran_step_start", "method"),  # LM, FIRE only if it fails
     "fire-short": ("-gran_fallback_max_it", "10"),   # FIRE stops short: no polish, LM checks
     "lbfgs": ("-gran_method", "lbfgs", "-gran_max_it", "5000"),
@@ -103,6 +104,13 @@ tolerance = 1e-10
     for line, row in zip(stages, rows):
         parts = line[len("  stages: "):].split("; ")
         assert parts[0].startswith(first + ":")
+        if route != "method-first":
+            # FIRE from rest to the tolerance, LM checks; with a polish budget LM polishes
+            # what FIRE brought to 1e-3
+            short = "(not converged)" in parts[0]
+            meth = "lbfgs to 1e-10" if route == "lbfgs" else "lm to 1e-10"
+            nxt = [meth] if route == "lm-polish" and not short else ["fire to 1e-10", meth]
+            assert [p.split(":")[0] for p in parts[1:1 + len(nxt)]] == nxt
         assert sum(int(s.split(": ")[1].split()[0]) for s in parts) == int(row["newton_its"])
     n_pp = E * np.sqrt(2 * R) / (3 * (1 - nu**2))
     n_pw = n_wall(E, nu, R)

@@ -112,12 +112,14 @@ def test_fire_converges_when_the_polish_fails(tmp_path):
     """Hertz: when the method fails again after FIRE's 1e-3 hand-back (found right after
     jamming at 5,000 spheres), FIRE goes on to the force tolerance.  Here the method is
     crippled to one iteration and no cuts are allowed, so only that last stage can converge
-    the step: it must land on the equilibrium the intact method finds."""
+    the step: it must land on the equilibrium the intact method finds.  (By default FIRE
+    polishes anyway; the method polishes with -gran_polish_max_it > 0.)"""
     s = tmp_path / "h.toml"
     s.write_text(bed500_scene(0.6201, 1))
     ref, fb = tmp_path / "ref", tmp_path / "fb"
-    gran("run", s, "--out", ref)
-    gran("run", s, "--out", fb, "-gran_max_it", "1", "-gran_max_cuts", "0")
+    lm = ("-gran_polish_max_it", "1000")
+    gran("run", s, "--out", ref, *lm)
+    gran("run", s, "--out", fb, *lm, "-gran_max_it", "1", "-gran_max_cuts", "0")
     r, f = read_summary(ref), read_summary(fb)
     assert len(f) == 2 and all(float(row["residual"]) < 1e-6 for row in f)
     assert int(f[1]["newton_its"]) > int(r[1]["newton_its"])
