@@ -35,12 +35,16 @@ class Cascade:
         self.stages = []   # (method, ftol, iterations, seconds, converged) of the last solve
 
     def solve_with(self, solver):
-        """Solve; when the solver stalls at the edge of the Verlet skin, rebuild and go on."""
+        """Solve; when the solver stalls at the edge of the Verlet skin, rebuild and go on.
+        FIRE and lbfgs rebuild the list themselves: a stop of theirs is their budget, and a
+        retry would hand them another one (up to 50x -gran_fallback_max_it)."""
         t, its = time.perf_counter(), 0
+        retry = solver.method not in ("fire", "lbfgs")
         for _ in range(self.max_rebuilds):
             res = solver.solve()
             its += res.iterations
-            if res.converged or self.system.displacement_since_build() < 0.25 * self.system.margin:
+            if (res.converged or not retry
+                    or self.system.displacement_since_build() < 0.25 * self.system.margin):
                 break
             self.system.rebuild()
         self.stages.append((solver.method, solver.ftol, its, time.perf_counter() - t,
