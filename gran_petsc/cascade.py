@@ -36,10 +36,10 @@ class Cascade:
 
     def solve_with(self, solver):
         """Solve; when the solver stalls at the edge of the Verlet skin, rebuild and go on.
-        FIRE and lbfgs rebuild the list themselves: a stop of theirs is their budget, and a
-        retry would hand them another one (up to 50x -gran_fallback_max_it)."""
+        A solver that rebuilds the list itself stops only at its budget: a retry would hand
+        it another one (FIRE: up to 50x -gran_fallback_max_it)."""
         t, its = time.perf_counter(), 0
-        retry = solver.method not in ("fire", "lbfgs")
+        retry = not solver.rebuilds_itself
         for _ in range(self.max_rebuilds):
             res = solver.solve()
             its += res.iterations

@@ -74,6 +74,8 @@ class Equilibrium:
             from gran_petsc.errors import UserError
             raise UserError(f"-gran_method {self.method!r}: expected one of {', '.join(METHODS)}")
         self.kind, defaults = METHODS[self.method]
+        # FIRE and lbfgs rebuild the Verlet list as they go; the others stall at its edge
+        self.rebuilds_itself = self.method in ("fire", "lbfgs")
         for k, v in {**defaults, **COMMON}.items():
             gopt.set_default(prefix + k, v)
         self.nl_eq = None
