@@ -454,7 +454,8 @@ class Fire:
     the time step of the stiffest contact setting the pace for all (near jamming the
     stiffnesses span decades).  dt starts at 0.2 and is at most 1 (M^-1 K has eigenvalues of
     order 1).  "unit": unit masses, dt0 = 0.2/sqrt(k_max), at most 10 dt0.  No particle
-    moves more than 0.02 mean radii per iteration.
+    moves more than 0.02 mean radii per iteration.  Every -gran_fire_restart iterations FIRE
+    starts again from rest.
     """
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
@@ -462,6 +463,7 @@ class Fire:
     def __init__(self, eq):
         self.eq = eq
         self.mass = gopt.get_str("gran_fire_mass")
+        self.restart = gopt.get_int("gran_fire_restart")
 
     def getSolution(self):
         return self.eq.system.X
@@ -506,6 +508,12 @@ class Fire:
             r = eq._reason(it)
             if r != 0:
                 return r == 1, STOP_REASON[r], it, 0
+            if self.restart and it and it % self.restart == 0:
+                # from rest: where FIRE crawls through a rearrangement with a small dt it
+                # often converges fast after a restart (40,000 spheres, one step: 11,069
+                # iterations against 22,961; bench/README.md "FIRE restarted from rest")
+                v[:] = 0.0
+                dt, alpha, n_pos = dt0, self.ALPHA0, 0
             ev = sysm.evaluate()
             if self.mass == "stiffness":
                 m = self._masses(ev, kbar)
@@ -541,7 +549,8 @@ class Fire:
             big = np.abs(step).max(initial=0.0)
             nl = sysm.contacts.nl
             xo = x.reshape(-1, 3)
-            moved = max(nl.max_displacement(xo),
+            # before the step: the evaluation's, unless FIRE just stepped back
+            moved = max(ev.moved if P > 0 else nl.max_displacement(xo),
                         nl.max_displacement(xo + step * min(1.0, dmax / big) if big > 0 else xo))
             big, moved = part.max_array([big, moved])
             if big > dmax:

@@ -50,6 +50,8 @@ GRAN_OPTIONS = {
                            "layer, the bed follows by relaxing)"),
     "gran_fire_mass": ("stiffness", "FIRE masses: stiffness (each particle's contact "
                        "stiffness: FIRE preconditioned by diag K) or unit"),
+    "gran_fire_restart": ("5000", "FIRE starts again from rest (v = 0, dt and alpha reset) "
+                          "every this many iterations; 0: never"),
     "gran_lbfgs_m": ("10", "lbfgs: curvature pairs kept"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
     "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),
@@ -91,6 +93,7 @@ CHECKS = {
     "gran_step_start": ("fire", "method"), "gran_polish_max_it": ("int", *NONNEG),
     "gran_fallback_nonlocal": ("coupled", "frozen"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
+    "gran_fire_restart": ("int", *NONNEG),
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),
     "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),
     "gran_mat_type": ("auto", "aij", "baij"), "gran_monitor": "bool",

@@ -37,6 +37,7 @@ class Evaluation:
     finite: bool
     valid: bool            # False: a particle left the Verlet skin; the list may miss contacts
     f_floor: float         # force of an overlap of -gran_overlap_floor x R: counts as zero
+    moved: float           # this rank's largest displacement since the list build (FIRE reuses)
 
     @property
     def residual(self) -> float:
@@ -161,11 +162,12 @@ class ParticleSystem:
         g2 = np.einsum("ij,ij->i", grad, grad)
         gmax = float(np.sqrt(g2.max())) if len(grad) else 0.0
         finite = bool(np.isfinite(gmax) and np.isfinite(fsum)) and not fold
-        stale = c.nl.max_displacement(x[:self.n_owned]) > 0.5 * self.margin
+        moved = c.nl.max_displacement(x[:self.n_owned])
+        stale = moved > 0.5 * self.margin
         sums = self.part.sum_array([fsum, cnt, 0.0 if finite else 1.0, float(stale), g2.sum()])
         gmax = self.part.max(gmax if np.isfinite(gmax) else np.inf)
         ev = Evaluation(x, state, grad, sums[0] / sums[1] if sums[1] else 0.0, sums[1], gmax,
-                        float(np.sqrt(sums[4])), sums[2] == 0, sums[3] == 0, self.f_floor)
+                        float(np.sqrt(sums[4])), sums[2] == 0, sums[3] == 0, self.f_floor, moved)
         self._cache = ([(ev, tag)] + self._cache)[:3]
         EV_CONTACT.end()
         return ev

@@ -70,6 +70,7 @@ ROUTES = {
     "method-first": ("-gran_step_start", "method"),  # LM, FIRE only if it fails
     "fire-short": ("-gran_fallback_max_it", "10"),   # FIRE stops short: no polish, LM checks
     "lbfgs": ("-gran_method", "lbfgs", "-gran_max_it", "5000"),
+    "fire-restart": ("-gran_fire_restart", "20"),    # FIRE from rest every 20 iterations
 }
 
 
