@@ -74,8 +74,7 @@ class Equilibrium:
             from gran_petsc.errors import UserError
             raise UserError(f"-gran_method {self.method!r}: expected one of {', '.join(METHODS)}")
         self.kind, defaults = METHODS[self.method]
-        # FIRE and lbfgs rebuild the Verlet list as they go; the others stall at its edge
-        self.rebuilds_itself = self.method in ("fire", "lbfgs")
+        self.rebuilds_itself = getattr(OWN_SOLVERS.get(self.kind), "rebuilds_itself", False)
         for k, v in {**defaults, **COMMON}.items():
             gopt.set_default(prefix + k, v)
         self.nl_eq = None
@@ -149,14 +148,8 @@ class Equilibrium:
     # setup ----------------------------------------------------------------------------
     def _create(self):
         comm = self.system.comm
-        if self.kind == "lm":
-            self.solver = LevenbergMarquardt(self)
-            return
-        if self.kind == "fire":
-            self.solver = Fire(self)
-            return
-        if self.kind == "lbfgs":
-            self.solver = Lbfgs(self)
+        if self.kind in OWN_SOLVERS:
+            self.solver = OWN_SOLVERS[self.kind](self)
             return
         if self.kind == "snes":
             s = PETSc.SNES().create(comm=comm)
@@ -459,6 +452,7 @@ class Fire:
     """
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
+    rebuilds_itself = True   # the Verlet list, as it goes (the SNES/TAO solvers stall at its edge)
 
     def __init__(self, eq):
         self.eq = eq
@@ -485,6 +479,11 @@ class Fire:
         return (float(np.dot(c.weight * s.P, s.dP) + np.dot(s.Pw, s.dPw)),
                 float(np.dot(c.weight, s.P) + s.Pw.sum()))
 
+    def _at_rest(self, n, dt0):
+        """FIRE's start state (velocities, dt, alpha, positive-power count): at the start and
+        at each restart."""
+        return np.zeros((n, 3)), dt0, self.ALPHA0, 0
+
     def solve(self):
         eq, sysm = self.eq, self.eq.system
         part = sysm.part
@@ -500,9 +499,8 @@ class Fire:
             kmax = part.max(float(max(s.dP.max(initial=0.0), s.dPw.max(initial=0.0))))
             dt0 = 0.2 / np.sqrt(kmax) if kmax > 0 else dmax
             dt_max = 10 * dt0
-        dt, dt_min = dt0, 0.02 * dt0
-        alpha, n_pos = self.ALPHA0, 0
-        v = np.zeros((sysm.n_owned, 3))
+        dt_min = 0.02 * dt0
+        v, dt, alpha, n_pos = self._at_rest(sysm.n_owned, dt0)
         it = 0
         while True:
             r = eq._reason(it)
@@ -512,8 +510,7 @@ class Fire:
                 # from rest: where FIRE crawls through a rearrangement with a small dt it
                 # often converges fast after a restart (40,000 spheres, one step: 11,069
                 # iterations against 22,961; bench/README.md "FIRE restarted from rest")
-                v[:] = 0.0
-                dt, alpha, n_pos = dt0, self.ALPHA0, 0
+                v, dt, alpha, n_pos = self._at_rest(sysm.n_owned, dt0)
             ev = sysm.evaluate()
             if self.mass == "stiffness":
                 m = self._masses(ev, kbar)
@@ -575,6 +572,7 @@ class Lbfgs:
     """
 
     MAX_MOVE, C1, BACKTRACKS = 0.05, 1e-4, 12
+    rebuilds_itself = True
 
     def __init__(self, eq):
         self.eq = eq
@@ -665,3 +663,7 @@ class Lbfgs:
                 mem.append((s, y, 1.0 / sy))
                 del mem[:-self.m]
             it += 1
+
+
+# the solvers written here (not PETSc's), by Equilibrium kind
+OWN_SOLVERS = {"lm": LevenbergMarquardt, "fire": Fire, "lbfgs": Lbfgs}
