@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import JAM_SCENE, read_summary, run_scene
+from conftest import JAM_SCENE, read_step, read_summary, run_scene
 
 BED = Path(__file__).parent / "data" / "bed_500_rho072.csv"
 SCENE = f"""
@@ -95,6 +95,22 @@ def test_same_result_on_any_rank_count(runs, np_):
         diff = max(abs(A.get(q, 0.0) - B.get(q, 0.0)) for q in set(A) | set(B))
         assert diff < 1e-4 * fm
 
+
+
+def test_hertz_depends_on_nu_only_through_the_plane_strain_modulus(runs, tmp_path):
+    """Hertz: P = (4/3) E* sqrt(R*) gamma^(3/2) with E* = E/(1 - nu^2), walls alike, so at
+    nu 0.45 the same bed takes the same positions and every force scales by
+    (1 - 0.35^2)/(1 - 0.45^2) = 1.1003 (the paper's Eq. 7, K_H proportional to E*).  Why the
+    paper's Hertz run at nu 0.45 is not repeated at 40,000 spheres (bench/README.md)."""
+    out, _ = run_scene(tmp_path, SCENE.replace("nu = 0.35", "nu = 0.45"), timeout=600)
+    ratio = (1 - 0.35**2) / (1 - 0.45**2)
+    for a, b in zip(read_summary(runs[1]), read_summary(out)):
+        assert float(b["rho"]) == pytest.approx(float(a["rho"]), rel=1e-12)
+        for key in ("p_top", "p_bottom", "p_wall"):
+            assert float(b[key]) == pytest.approx(ratio * float(a[key]), rel=1e-6)
+        assert b["z_mean"] == a["z_mean"]
+    xa, xb = read_step(runs[1], 3)["particles/x"], read_step(out, 3)["particles/x"]
+    assert np.abs(xb - xa).max() < 1e-9 * 0.125   # R = 0.125 mm
 
 
 
