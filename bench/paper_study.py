@@ -4,12 +4,17 @@
     .venv/bin/python bench/paper_study.py --model hertz --nu 0.35            # 40,000 spheres
     .venv/bin/python bench/paper_study.py --model nonlocal --nu 0.45
     .venv/bin/python bench/paper_study.py --n 5000 --budget 5400             # scaled down
+    .venv/bin/python bench/paper_study.py --model nonlocal --start-from n40000_hertz_nu0.35
+                                                   # from that run's jammed state (step 0)
 
 The paper's scene: N = 40,000 spheres of R = 0.125 mm, E = 7000 MPa, nu 0.35 or 0.45, a 10 mm
 die (radius 5 mm), ballistic deposition with restructuring, jamming by the punch, then 125
 load steps in equal steps of relative density to rho = 1 (Hertz; the nonlocal run stops
 cleanly at the fold of the nonlocal law, which is "as far as it has solutions").  With --n
-the die radius scales as N^(1/3) (same bed aspect ratio and wall fraction).
+the die radius scales as N^(1/3) (same bed aspect ratio and wall fraction).  --start-from TAG
+skips deposition and jamming: the bed is TAG's step 0 (positions and punch gap, written to
+the work folder's jammed_bed.h5; the paper compares both models on one initial bed), and the
+tag gets "_from_TAG".
 
 The run goes through the CLI (`mpirun -n NP gran-petsc run`), under a wall-clock --budget
 (seconds; the run is stopped there, its converged steps stay); run the same command again
@@ -42,16 +47,50 @@ OUT = common.RESULTS / "paper_study"
 WD = common.WORK / "paper_study"
 
 
-def scene_toml(n, nu, model, steps, seed, every):
+def scene_toml(n, nu, model, steps, seed, every, start=None):
     rc = common.die_radius_for(n)
+    if start is None:
+        particles = (f'generator = "ballistic"\ncount = {n}\nradius = {common.R_PAPER!r}\n'
+                     f"seed = {seed}\n")
+        die = ""
+    else:   # (bed file, bottom, gap) of another run's jammed state
+        particles = f'file = "{start[0]}"\n'
+        die = f"bottom = {start[1]!r}\nheight = {start[2]!r}\n"
     return (f"# the paper's die compaction (bench/paper_study.py), N = {n}\n"
             f"[material]\nE = 7000.0\nnu = {nu!r}\n\n"
-            f'[particles]\ngenerator = "ballistic"\ncount = {n}\nradius = {common.R_PAPER!r}\n'
-            f"seed = {seed}\n\n"
-            f"[die]\nradius = {rc!r}\nfinal_density = 1.0\n\n"
+            f"[particles]\n{particles}\n"
+            f"[die]\nradius = {rc!r}\n{die}final_density = 1.0\n\n"
             f"[load]\nsteps = {steps}\n\n"
             f'[model]\ncontact = "{model}"\n\n'
             f"[output]\nevery = {every}\n")
+
+
+def jammed_bed(src_tag, dest, n):
+    """Write step 0 (the jammed state) of run src_tag as a bed file: (name, bottom, gap)."""
+    import h5py
+    import numpy as np
+
+    from gran_petsc.bed import Bed, write_bed
+
+    res = WD / src_tag / "run" / "results.h5"
+    if not res.exists():
+        raise SystemExit(f"--start-from {src_tag}: no {res}")
+    with h5py.File(res, "r") as f:
+        if "0" not in f["steps"]:
+            raise SystemExit(f"--start-from {src_tag}: {res} has no step 0")
+        s0 = f["steps/0"]
+        x, r = s0["particles/x"][...], f["particles/radius"][...]
+        species = f["particles/species"][...]
+        names = [str(n) for n in f["walls"].attrs["names"]]
+        bottom = float(f["die"].attrs["bottom"])
+        gap = float(s0["walls/point"][names.index("top"), 2]) - bottom
+        rho = float(s0.attrs["rho"])
+    if len(r) != n:
+        raise SystemExit(f"--start-from {src_tag}: its bed has {len(r)} spheres, not --n {n}")
+    write_bed(Bed(x=x, r=r, species=np.asarray(species, dtype=int)), dest,
+              {"die_bottom": bottom, "die_height": gap, "jammed": 1, "rho": rho,
+               "source": str(res)})
+    return dest.name, bottom, gap
 
 
 def main(argv=None):
@@ -68,12 +107,18 @@ def main(argv=None):
     ap.add_argument("--np", type=int, default=2, dest="np_")
     ap.add_argument("--budget", type=float, default=3600.0,
                     help="wall-clock seconds for this invocation (default 3600)")
+    ap.add_argument("--start-from", metavar="TAG",
+                    help="start from step 0 (the jammed state: positions and punch gap) of "
+                         "the run TAG (e.g. n40000_hertz_nu0.35) instead of depositing and "
+                         "jamming a bed; the same load steps follow")
     ap.add_argument("--fresh", action="store_true", help="discard an earlier run of this tag")
     ap.add_argument("--report-only", action="store_true",
                     help="do not run: only postprocess the run as it stands")
     args = ap.parse_args(argv)
 
     tag = f"n{args.n}_{args.model}_nu{args.nu:g}"
+    if args.start_from:
+        tag += f"_from_{args.start_from}"
     wd, out = WD / tag, OUT / tag
     run_dir = wd / "run"
     if args.report_only:
@@ -86,7 +131,12 @@ def main(argv=None):
     wd.mkdir(parents=True, exist_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     scene = wd / "scene.toml"
-    text = scene_toml(args.n, args.nu, args.model, args.steps, args.seed, args.every)
+    start = None
+    if args.start_from:
+        bed = wd / "jammed_bed.h5"
+        start = ((bed.name, *_bed_die(bed)) if bed.exists()
+                 else jammed_bed(args.start_from, bed, args.n))
+    text = scene_toml(args.n, args.nu, args.model, args.steps, args.seed, args.every, start)
     resume = (run_dir / "summary.csv").exists() and scene.exists() and scene.read_text() == text
     scene.write_text(text)
     (out / "scene.toml").write_text(text)
@@ -129,6 +179,12 @@ def main(argv=None):
     if rows:
         report(run_dir, wd, out, env)
     return 0
+
+
+def _bed_die(bed):
+    import h5py
+    with h5py.File(bed, "r") as f:
+        return float(f["bed"].attrs["die_bottom"]), float(f["bed"].attrs["die_height"])
 
 
 def _tail(path, nbytes=4096):
