@@ -14,8 +14,9 @@ equilibria.  For each state and -gran_nl_method picard / anderson, a NonlocalMod
   * cold solve: NonlocalModel.solve from gamma_NL = 0 (sweeps_last, seconds);
   * warm solve: from the converged gamma_NL after a small random move (1e-3 R rms, like a
     late Newton step): sweeps, seconds;
-  * one sweep: the map _G timed directly (median of reps), and the per-position triplet
-    build (_triplets) that each solve does once.
+  * one sweep: the map _G timed directly (median of reps); triplets_s: the triplet
+    structure and sweep matrix built from scratch (after a list rebuild or a reach
+    change); matrix_s: the matrix alone at a new position (what each solve does once).
 Part B (CLI, the committed 500 bed, E 7000, nu 0.35): load steps of d_rho = 1/125 of the
 compaction from equilibria at rho 0.62 (the jammed bed) and ~0.80 (a Hertz compaction of it),
 hertz vs nonlocal (anderson, picard): mean seconds per load step excluding step 0 (which
@@ -105,12 +106,16 @@ def worker(args, petsc_argv):
             row.update(status_cold=status, sweeps_cold=nl.sweeps_last, seconds_cold=t_cold,
                        seconds_per_sweep_cold=t_cold / max(1, nl.sweeps_last))
             # triplets and one sweep, timed directly
-            tt = []
+            tt, tm = [], []
             for _ in range(args.reps):
+                nl._st = None             # structure (per list / reach change) + matrix
                 t0 = time.perf_counter()
-                trip = nl._triplets(system, xl, geom)
+                nl._M = nl._matrix(system, geom)
                 tt.append(time.perf_counter() - t0)
-            nl._trip = trip
+            for _ in range(args.reps):    # matrix alone: what each new position costs
+                t0 = time.perf_counter()
+                nl._M = nl._matrix(system, geom)
+                tm.append(time.perf_counter() - t0)
             g = nl._g.getArray(readonly=True).copy()
             tg = []
             for _ in range(args.reps):
@@ -119,9 +124,10 @@ def worker(args, petsc_argv):
                 nl._G(g)
                 comm.Barrier()
                 tg.append(time.perf_counter() - t0)
-            act = system.part.sum_array([float(c.m), float(len(c.wp)), float(len(trip[2]))])
+            act = system.part.sum_array([float(c.m), float(len(c.wp)), float(nl._M.nnz)])
             gmax = system.part.max(float(np.abs(nl.gamma_nl).max(initial=0.0)))
-            row.update(triplets_s=float(np.median(tt)), sweep_G_s=float(np.median(tg)),
+            row.update(triplets_s=float(np.median(tt)), matrix_s=float(np.median(tm)),
+                       sweep_G_s=float(np.median(tg)),
                        sweep_G_min_s=min(tg), pp_candidates=act[0], pw_candidates=act[1],
                        triplets=act[2], gamma_nl_max_over_R=gmax / system.r_mean)
             # warm solves after small moves (every particle, by gid, the same on all ranks)

@@ -32,13 +32,23 @@ def contact_radius(r_star, delta):
     return np.sqrt(r_star * np.maximum(delta, 0.0))
 
 
+def nonlocal_coefficients(E, nu, R):
+    """(k0, a0, a1, a2) of c(theta) = k0 (a0 + a1 s + a2 s^2) / s: fixed per particle, so a
+    sweep over many angles evaluates only the polynomial."""
+    return ((1.0 + nu) / (4.0 * math.pi * R * E), -2.0 * (1.0 - nu), -2.0 * (1.0 - 2.0 * nu),
+            7.0 - 8.0 * nu)
+
+
+def nonlocal_compliance_at(s, k0, a0, a1, a2):
+    return k0 * (a0 + (a1 + a2 * s) * s) / s
+
+
 def nonlocal_compliance(s, E, nu, R):
     """c(theta) = 1/n^NL for s = sin(theta/2) > 0 (physics.md; paper Eq. 2 inverted).
 
     Finite wherever n^NL passes through infinity, so sums over contacts stay smooth.
     """
-    return (1.0 + nu) * (-2.0 * (1.0 - nu) - 2.0 * (1.0 - 2.0 * nu) * s
-                         + (7.0 - 8.0 * nu) * s * s) / (4.0 * math.pi * R * E * s)
+    return nonlocal_compliance_at(s, *nonlocal_coefficients(E, nu, R))
 
 
 NORMAL_LAWS = {"hertz": hertz}

@@ -25,8 +25,10 @@ from __future__ import annotations
 import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
+from scipy import sparse
 
-from gran_petsc.laws import nonlocal_compliance
+from gran_petsc.laws import nonlocal_coefficients, nonlocal_compliance_at
+
 
 EV_SWEEP = PETSc.Log.Event("GranNonlocal")
 
@@ -63,6 +65,8 @@ class NonlocalModel:
         self.evaluations = 0
         self.failed = None       # message of the last fold / divergence
         self._keys = None
+        self._layout = 0         # neighbor-list layout (the triplet structure depends on it)
+        self._st = None
         self._snes = None
         self._sf = None
 
@@ -73,6 +77,7 @@ class NonlocalModel:
         n = part.n_total
         keys = pa * n + pb
         self.m, self.k = c.m, len(c.wp)
+        self._layout += 1
         self.own_pp = np.flatnonzero(c.owned_a)
         self.ghost_pp = np.flatnonzero(~c.owned_a)
         self.n_own = len(self.own_pp) + self.k
@@ -154,24 +159,20 @@ class NonlocalModel:
         self._snes = s
 
     # the map G ------------------------------------------------------------------------------
-    def _triplets(self, system, x, geom):
-        """Half-edges at owned particles and all ordered pairs of them (same particle)."""
+    def _structure(self, system, near, near_w):
+        """Which half-edges meet at each owned particle (the triplets), in row order of the
+        sweep matrix: it changes only with the list and the reach masks, not with x."""
         c = system.contacts
-        n, d, gamma, nw, gw, cw, aw = geom
         no = system.n_owned
         oa, ob = np.flatnonzero(c.owned_a), np.flatnonzero(c.owned_b)
-        # reach: contacts that the largest plausible gamma_NL could close
-        near = gamma > -system.margin
-        near_w = gw > -system.margin
         oa, ob = oa[near[oa]], ob[near[ob]]
         wsel = np.flatnonzero(near_w)
         p = np.concatenate([c.a[oa], c.b[ob], c.wp[wsel]])
         con = np.concatenate([oa, ob, self.m + wsel])          # local contact index
-        u = np.concatenate([-n[oa], n[ob], -nw[wsel]])           # from particle toward contact
-        side_b = np.concatenate([np.zeros(len(oa), bool), np.ones(len(ob), bool),
-                                 np.zeros(len(wsel), bool)])
+        # u (from particle toward contact) = sign * normal of that contact
+        sign = np.concatenate([-np.ones(len(oa)), np.ones(len(ob)), -np.ones(len(wsel))])
         order = np.argsort(p, kind="stable")
-        p, con, u, side_b = p[order], con[order], u[order], side_b[order]
+        p, con, sign = p[order], con[order], sign[order]
         deg = np.bincount(p, minlength=no)
         start = np.cumsum(deg) - deg
         cnt = deg[p]
@@ -180,16 +181,40 @@ class NonlocalModel:
         partner = start[p][rep] + offs
         keep = partner != rep
         recv, src = rep[keep], partner[keep]
-        cos = np.einsum("ij,ij->i", u[recv], u[src])
-        s = np.sqrt(np.clip(0.5 * (1.0 - cos), 1e-12, 1.0))
+        # sweep matrix: row = receiving contact, column = source contact; no duplicates (a
+        # source at both ends of a contact is the contact itself, excluded), CSR order
+        rows = con[recv]
+        t = np.argsort(rows, kind="stable")
+        recv, src, rows = recv[t], src[t], rows[t]
+        nc = self.m + self.k
         pp = p[recv]
-        comp = self.scale * nonlocal_compliance(s, c.E[pp], c.nu[pp], c.r[pp])
-        return con, side_b, recv, con[src], comp
+        k0, *a = nonlocal_coefficients(c.E[pp], c.nu[pp], c.r[pp])
+        self._st = {
+            "near": near.copy(), "near_w": near_w.copy(), "layout": self._layout,
+            "con": con, "sign": sign, "recv": recv, "src": src,
+            "indptr": np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=nc))]),
+            "indices": con[src], "shape": (nc, nc),
+            "coef": (self.scale * k0, *a),
+        }
 
-    def _half_sums(self, P_all):
-        """A per half-edge = sum over the particle's other contacts of P c."""
-        con, side_b, recv, src_con, comp = self._trip
-        return np.bincount(recv, P_all[src_con] * comp, minlength=len(con))
+    def _matrix(self, system, geom):
+        """The sweep matrix at this x: M[c, k] = compliance of contact k's force at contact
+        c's particle, so that M @ P gives each contact's local part of gamma_NL."""
+        n, _, gamma, nw, gw, _, _ = geom
+        near = gamma > -system.margin     # reach: contacts the largest plausible gamma_NL
+        near_w = gw > -system.margin      # could close
+        st = self._st
+        if (st is None or st["layout"] != self._layout or not np.array_equal(st["near"], near)
+                or not np.array_equal(st["near_w"], near_w)):
+            self._structure(system, near, near_w)
+            st = self._st
+        # per component: 1-D gathers are ~3x faster than gathering rows of an [T, 3] array
+        u = np.ascontiguousarray((np.concatenate([n, nw])[st["con"]] * st["sign"][:, None]).T)
+        recv, src = st["recv"], st["src"]
+        cos = sum(ud.take(recv) * ud.take(src) for ud in u)
+        sn = np.sqrt(np.clip(0.5 * (1.0 - cos), 1e-12, 1.0))
+        comp = nonlocal_compliance_at(sn, *st["coef"])
+        return sparse.csr_matrix((comp, st["indices"], st["indptr"]), shape=st["shape"])
 
     def _spread(self, g_own):
         """gamma_NL of every local contact from the owned entries (ghost copies via SF)."""
@@ -206,15 +231,12 @@ class NonlocalModel:
         """One sweep: owned gamma_NL -> G(gamma_NL) for owned contacts."""
         c = self._contacts
         g_all = self._spread(g_own)
-        gamma_all, nH_all = self._gamma_all, self._nH_all
-        P_all, _ = c.law(nH_all, gamma_all + g_all)
-        A = self._half_sums(P_all)
-        con, side_b = self._trip[0], self._trip[1]
-        # per contact: a-side (or wall) half and b-side half
-        half_a = np.bincount(con[~side_b], A[~side_b], minlength=self.m + self.k)
-        half_b = np.bincount(con[side_b], A[side_b], minlength=self.m + self.k)
-        root = (half_a + half_b)[self.own_local]
-        leafdata = half_b[self.ghost_pp]
+        P_all, _ = c.law(self._nH_all, self._gamma_all + g_all)
+        # each contact's sum over this rank's half-edges; a ghost contact has only its
+        # b side here, which goes to the owner
+        local = self._M @ P_all
+        root = local[self.own_local]
+        leafdata = local[self.ghost_pp]
         self._sf.reduceBegin(MPI.DOUBLE, leafdata, root, MPI.SUM)
         self._sf.reduceEnd(MPI.DOUBLE, leafdata, root, MPI.SUM)
         return root, g_all
@@ -245,7 +267,7 @@ class NonlocalModel:
             self._contacts = c
             self._gamma_all = np.concatenate([geom[2], geom[4]])
             self._nH_all = np.concatenate([c.nH, c.nHw])
-            self._trip = self._triplets(system, x, geom)
+            self._M = self._matrix(system, geom)
             self._blowup = system.r_mean   # gamma_NL of a radius: no physical solution
             g0 = np.concatenate([self.gamma_nl, self.gamma_nl_w])[self.own_local]
             self._g.setArray(g0)
@@ -276,7 +298,7 @@ class NonlocalModel:
         self._contacts = c
         self._gamma_all = np.concatenate([geom[2], geom[4]])
         self._nH_all = np.concatenate([c.nH, c.nHw])
-        self._trip = self._triplets(system, ev.x, geom)
+        self._M = self._matrix(system, geom)
         own, _ = self._G(np.zeros(self.n_own))
         g_all = self._spread(own)
         P0, _ = c.law(self._nH_all, self._gamma_all)
