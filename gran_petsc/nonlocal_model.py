@@ -16,8 +16,10 @@ its lower-PETSc endpoint (wall contacts by the particle's owner); the other endp
 holds a ghost copy.  Each sweep, a PETSc SF broadcasts gamma_NL from owners to ghost copies
 and reduces the ghost side's half-sum back to the owner.
 
-Vectorized over triplets (pairs of half-edges meeting at an owned particle), rebuilt at each
-position x (the angles change); the sweeps at fixed x only rescale by the forces.
+Vectorized over triplets (pairs of half-edges meeting at an owned particle): which contacts
+meet where is kept until the neighbor list or the reach changes; at each position x the
+angles give the compliances, a CSR matrix M (receiving contact x source contact), and a
+sweep at fixed x is one product M @ P.
 """
 
 from __future__ import annotations
