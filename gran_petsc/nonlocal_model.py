@@ -29,7 +29,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 from scipy import sparse
 
-from gran_petsc.laws import nonlocal_coefficients, nonlocal_compliance_at
+from gran_petsc.laws import nonlocal_coefficients
 
 
 EV_SWEEP = PETSc.Log.Event("GranNonlocal")
@@ -190,13 +190,15 @@ class NonlocalModel:
         recv, src, rows = recv[t], src[t], rows[t]
         nc = self.m + self.k
         pp = p[recv]
-        k0, *a = nonlocal_coefficients(c.E[pp], c.nu[pp], c.r[pp])
+        k0, a0, a1, a2 = nonlocal_coefficients(c.E[pp], c.nu[pp], c.r[pp])
+        k0 = self.scale * k0
         self._st = {
             "near": near.copy(), "near_w": near_w.copy(), "layout": self._layout,
             "con": con, "sign": sign, "recv": recv, "src": src,
             "indptr": np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=nc))]),
             "indices": con[src], "shape": (nc, nc),
-            "coef": (self.scale * k0, *a),
+            # c = b0 / s + b1 + b2 s (laws.nonlocal_compliance_at), per triplet
+            "b": (k0 * a0, k0 * a1, k0 * a2),
         }
 
     def _matrix(self, system, geom):
@@ -206,16 +208,28 @@ class NonlocalModel:
         near = gamma > -system.margin     # reach: contacts the largest plausible gamma_NL
         near_w = gw > -system.margin      # could close
         st = self._st
-        if (st is None or st["layout"] != self._layout or not np.array_equal(st["near"], near)
-                or not np.array_equal(st["near_w"], near_w)):
+        # a contact that left the reach may stay (its terms are what they are: more exact,
+        # not less); only one that entered it needs the structure rebuilt
+        if (st is None or st["layout"] != self._layout or np.any(near & ~st["near"])
+                or np.any(near_w & ~st["near_w"])):
             self._structure(system, near, near_w)
             st = self._st
+        recv, src, con, sign = st["recv"], st["src"], st["con"], st["sign"]
         # per component: 1-D gathers are ~3x faster than gathering rows of an [T, 3] array
-        u = np.ascontiguousarray((np.concatenate([n, nw])[st["con"]] * st["sign"][:, None]).T)
-        recv, src = st["recv"], st["src"]
-        cos = sum(ud.take(recv) * ud.take(src) for ud in u)
-        sn = np.sqrt(np.clip(0.5 * (1.0 - cos), 1e-12, 1.0))
-        comp = nonlocal_compliance_at(sn, *st["coef"])
+        cos = np.zeros(len(recv))
+        for d in range(3):
+            ud = np.concatenate([n[:, d], nw[:, d]]).take(con)
+            ud *= sign
+            cos += ud.take(recv) * ud.take(src)
+        # s = sin(theta/2) = sqrt((1 - cos)/2), kept off 0 (the compliance has 1/s)
+        np.subtract(1.0, cos, out=cos)
+        cos *= 0.5
+        np.clip(cos, 1e-12, 1.0, out=cos)
+        sn = np.sqrt(cos, out=cos)
+        b0, b1, b2 = st["b"]
+        comp = b0 / sn
+        comp += b1
+        comp += b2 * sn
         return sparse.csr_matrix((comp, st["indices"], st["indptr"]), shape=st["shape"])
 
     def _spread(self, g_own):
