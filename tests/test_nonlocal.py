@@ -178,6 +178,53 @@ def test_vectorized_sweep_matches_dense_algorithm2():
         assert ours[con] == pytest.approx(g, abs=1e-10), con
 
 
+def test_sweep_structure_kept_when_a_contact_leaves_the_reach():
+    """The triplet structure is rebuilt with the Verlet list only: a contact that moves out
+    of the reach (gap > skin) stays in it.  Its force is zero, so every other gamma_NL is
+    the dense Algorithm 2's at the new positions, whose contact list no longer has it."""
+    rng = np.random.default_rng(12)
+    n = 8
+    r = rng.uniform(0.9, 1.1, n)
+    x = rng.uniform(-1.7, 1.7, (n, 3))
+    walls = [Plane("floor", np.array([0, 0, -2.3]), np.array([0.0, 0.0, 1.0])),
+             Cylinder("die", np.array([0.0, 0.0, 0.0]), np.array([0, 0, 1.0]), 2.7)]
+    mats = [Material(100.0, 0.3), Material(60.0, 0.42)]
+    species = rng.integers(0, 2, n)
+    s = ParticleSystem(MPI.COMM_WORLD, Bed(x, r, species), mats, walls, skin=0.6)
+    s.nonlocal_model = NonlocalModel(s, MODEL)
+    s.rebuild()
+    s.evaluate()
+    nl, c, gid = s.nonlocal_model, s.contacts, s.halo.gid
+    # the open pair whose gap is nearest the skin: pull its b particle out past the skin
+    xl = s.halo.gather(s.X)
+    d = np.linalg.norm(xl[c.a] - xl[c.b], axis=1)
+    gap = d - r[gid[c.a]] - r[gid[c.b]]
+    k = int(np.argmin(np.where(gap > 0, s.margin - gap, np.inf)))
+    move = s.margin - gap[k] + 0.02 * s.margin
+    assert 0 < move < 0.5 * s.margin            # the list stays valid, no rebuild
+    x2 = x.copy()
+    u = (xl[c.b[k]] - xl[c.a[k]]) / d[k]
+    x2[gid[c.b[k]]] += move * u
+    st = nl._st
+    X = s.X.duplicate()
+    X.setArray(x2[gid[:s.n_owned]].ravel())
+    X.copy(s.X)
+    s.evaluate()
+    assert nl._st is st and st["near"][k]        # structure kept, the pair still in it
+    E = np.array([m.E for m in mats])[species]
+    nu = np.array([m.nu for m in mats])[species]
+    cons, ref = dense_algorithm2(x2, r, E, nu, walls, reach=s.margin)
+    pair = (min(gid[c.a[k]], gid[c.b[k]]), max(gid[c.a[k]], gid[c.b[k]]), -1)
+    assert pair not in cons
+    ours = {}
+    for q in range(c.m):
+        ours[(min(gid[c.a[q]], gid[c.b[q]]), max(gid[c.a[q]], gid[c.b[q]]), -1)] = nl.gamma_nl[q]
+    for q in range(len(c.wp)):
+        ours[(gid[c.wp[q]], -1, c.ww[q])] = nl.gamma_nl_w[q]
+    for con, g in zip(cons, ref):
+        assert ours[con] == pytest.approx(g, abs=1e-10), con
+
+
 def test_lateral_contacts_loaded_by_gamma_nl(tmp_path):
     """Two spheres side by side between plates and two side walls, all lateral contacts
     exactly touching: compressing vertically loads them through gamma_NL (c(pi/2) > 0).
