@@ -148,7 +148,8 @@ def dense_algorithm2(x, r, E, nu, walls, reach, tol=1e-15):
     raise AssertionError("dense Algorithm 2 did not converge")
 
 
-def test_vectorized_sweep_matches_dense_algorithm2():
+def _eight_spheres():
+    """Eight spheres of two materials between a floor and a die wall, nonlocal, one rank."""
     rng = np.random.default_rng(12)
     n = 8
     r = rng.uniform(0.9, 1.1, n)
@@ -160,19 +161,28 @@ def test_vectorized_sweep_matches_dense_algorithm2():
     s = ParticleSystem(MPI.COMM_WORLD, Bed(x, r, species), mats, walls, skin=0.6)
     s.nonlocal_model = NonlocalModel(s, MODEL)
     s.rebuild()
-    ev = s.evaluate()
-    nl = s.nonlocal_model
-    assert ev.finite and (ev.state.P > 0).sum() >= 6 and (ev.state.Pw > 0).sum() >= 2
     E = np.array([m.E for m in mats])[species]
     nu = np.array([m.nu for m in mats])[species]
-    cons, ref = dense_algorithm2(x, r, E, nu, walls, reach=s.margin)
-    c = s.contacts
-    gid = s.halo.gid
+    return s, x, r, E, nu, walls
+
+
+def _gamma_nl_by_key(s):
+    """Our gamma_NL keyed as dense_algorithm2's contacts: (i, j, -1) or (i, -1, wall)."""
+    nl, c, gid = s.nonlocal_model, s.contacts, s.halo.gid
     ours = {}
     for k in range(c.m):
         ours[(min(gid[c.a[k]], gid[c.b[k]]), max(gid[c.a[k]], gid[c.b[k]]), -1)] = nl.gamma_nl[k]
     for k in range(len(c.wp)):
         ours[(gid[c.wp[k]], -1, c.ww[k])] = nl.gamma_nl_w[k]
+    return ours
+
+
+def test_vectorized_sweep_matches_dense_algorithm2():
+    s, x, r, E, nu, walls = _eight_spheres()
+    ev = s.evaluate()
+    assert ev.finite and (ev.state.P > 0).sum() >= 6 and (ev.state.Pw > 0).sum() >= 2
+    cons, ref = dense_algorithm2(x, r, E, nu, walls, reach=s.margin)
+    ours = _gamma_nl_by_key(s)
     assert abs(ref).max() > 1e-3
     for con, g in zip(cons, ref):
         assert ours[con] == pytest.approx(g, abs=1e-10), con
@@ -182,17 +192,7 @@ def test_sweep_structure_kept_when_a_contact_leaves_the_reach():
     """The triplet structure is rebuilt with the Verlet list only: a contact that moves out
     of the reach (gap > skin) stays in it.  Its force is zero, so every other gamma_NL is
     the dense Algorithm 2's at the new positions, whose contact list no longer has it."""
-    rng = np.random.default_rng(12)
-    n = 8
-    r = rng.uniform(0.9, 1.1, n)
-    x = rng.uniform(-1.7, 1.7, (n, 3))
-    walls = [Plane("floor", np.array([0, 0, -2.3]), np.array([0.0, 0.0, 1.0])),
-             Cylinder("die", np.array([0.0, 0.0, 0.0]), np.array([0, 0, 1.0]), 2.7)]
-    mats = [Material(100.0, 0.3), Material(60.0, 0.42)]
-    species = rng.integers(0, 2, n)
-    s = ParticleSystem(MPI.COMM_WORLD, Bed(x, r, species), mats, walls, skin=0.6)
-    s.nonlocal_model = NonlocalModel(s, MODEL)
-    s.rebuild()
+    s, x, r, E, nu, walls = _eight_spheres()
     s.evaluate()
     nl, c, gid = s.nonlocal_model, s.contacts, s.halo.gid
     # the open pair whose gap is nearest the skin: pull its b particle out past the skin
@@ -206,21 +206,13 @@ def test_sweep_structure_kept_when_a_contact_leaves_the_reach():
     u = (xl[c.b[k]] - xl[c.a[k]]) / d[k]
     x2[gid[c.b[k]]] += move * u
     st = nl._st
-    X = s.X.duplicate()
-    X.setArray(x2[gid[:s.n_owned]].ravel())
-    X.copy(s.X)
+    s.X.setArray(x2[gid[:s.n_owned]].ravel())
     s.evaluate()
     assert nl._st is st and st["near"][k]        # structure kept, the pair still in it
-    E = np.array([m.E for m in mats])[species]
-    nu = np.array([m.nu for m in mats])[species]
     cons, ref = dense_algorithm2(x2, r, E, nu, walls, reach=s.margin)
     pair = (min(gid[c.a[k]], gid[c.b[k]]), max(gid[c.a[k]], gid[c.b[k]]), -1)
     assert pair not in cons
-    ours = {}
-    for q in range(c.m):
-        ours[(min(gid[c.a[q]], gid[c.b[q]]), max(gid[c.a[q]], gid[c.b[q]]), -1)] = nl.gamma_nl[q]
-    for q in range(len(c.wp)):
-        ours[(gid[c.wp[q]], -1, c.ww[q])] = nl.gamma_nl_w[q]
+    ours = _gamma_nl_by_key(s)
     for con, g in zip(cons, ref):
         assert ours[con] == pytest.approx(g, abs=1e-10), con
 
