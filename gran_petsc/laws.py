@@ -33,14 +33,17 @@ def contact_radius(r_star, delta):
 
 
 def nonlocal_coefficients(E, nu, R):
-    """(k0, a0, a1, a2) of c(theta) = k0 (a0 + a1 s + a2 s^2) / s: fixed per particle, so a
-    sweep over many angles evaluates only the polynomial."""
-    return ((1.0 + nu) / (4.0 * math.pi * R * E), -2.0 * (1.0 - nu), -2.0 * (1.0 - 2.0 * nu),
-            7.0 - 8.0 * nu)
+    """(b0, b1, b2) of c(theta) = b0 / s + b1 + b2 s, s = sin(theta/2): fixed per particle,
+    so a sweep over many angles evaluates only these three terms."""
+    k0 = (1.0 + nu) / (4.0 * math.pi * R * E)
+    return -2.0 * (1.0 - nu) * k0, -2.0 * (1.0 - 2.0 * nu) * k0, (7.0 - 8.0 * nu) * k0
 
 
-def nonlocal_compliance_at(s, k0, a0, a1, a2):
-    return k0 * (a0 + (a1 + a2 * s) * s) / s
+def nonlocal_compliance_at(s, b0, b1, b2):
+    c = b0 / s
+    c += b1
+    c += b2 * s
+    return c
 
 
 def nonlocal_compliance(s, E, nu, R):

@@ -29,7 +29,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 from scipy import sparse
 
-from gran_petsc.laws import nonlocal_coefficients
+from gran_petsc.laws import nonlocal_coefficients, nonlocal_compliance_at
 
 
 EV_SWEEP = PETSc.Log.Event("GranNonlocal")
@@ -67,8 +67,7 @@ class NonlocalModel:
         self.evaluations = 0
         self.failed = None       # message of the last fold / divergence
         self._keys = None
-        self._layout = 0         # neighbor-list layout (the triplet structure depends on it)
-        self._st = None
+        self._st = None          # triplet structure of the current neighbor list
         self._snes = None
         self._sf = None
 
@@ -79,7 +78,7 @@ class NonlocalModel:
         n = part.n_total
         keys = pa * n + pb
         self.m, self.k = c.m, len(c.wp)
-        self._layout += 1
+        self._st = None
         self.own_pp = np.flatnonzero(c.owned_a)
         self.ghost_pp = np.flatnonzero(~c.owned_a)
         self.n_own = len(self.own_pp) + self.k
@@ -190,15 +189,13 @@ class NonlocalModel:
         recv, src, rows = recv[t], src[t], rows[t]
         nc = self.m + self.k
         pp = p[recv]
-        k0, a0, a1, a2 = nonlocal_coefficients(c.E[pp], c.nu[pp], c.r[pp])
-        k0 = self.scale * k0
+        b = nonlocal_coefficients(c.E[pp], c.nu[pp], c.r[pp])
         self._st = {
-            "near": near.copy(), "near_w": near_w.copy(), "layout": self._layout,
+            "near": near, "near_w": near_w,
             "con": con, "sign": sign, "recv": recv, "src": src,
             "indptr": np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=nc))]),
             "indices": con[src], "shape": (nc, nc),
-            # c = b0 / s + b1 + b2 s (laws.nonlocal_compliance_at), per triplet
-            "b": (k0 * a0, k0 * a1, k0 * a2),
+            "b": tuple(self.scale * bi for bi in b),    # compliance terms, per triplet
         }
 
     def _matrix(self, system, geom):
@@ -210,7 +207,7 @@ class NonlocalModel:
         st = self._st
         # a contact that left the reach may stay (its terms are what they are: more exact,
         # not less); only one that entered it needs the structure rebuilt
-        if (st is None or st["layout"] != self._layout or np.any(near & ~st["near"])
+        if (st is None or np.any(near & ~st["near"])
                 or np.any(near_w & ~st["near_w"])):
             self._structure(system, near, near_w)
             st = self._st
@@ -226,10 +223,7 @@ class NonlocalModel:
         cos *= 0.5
         np.clip(cos, 1e-12, 1.0, out=cos)
         sn = np.sqrt(cos, out=cos)
-        b0, b1, b2 = st["b"]
-        comp = b0 / sn
-        comp += b1
-        comp += b2 * sn
+        comp = nonlocal_compliance_at(sn, *st["b"])
         return sparse.csr_matrix((comp, st["indices"], st["indptr"]), shape=st["shape"])
 
     def _spread(self, g_own):
