@@ -87,10 +87,18 @@ def jammed_bed(src_tag, dest, n):
         rho = float(s0.attrs["rho"])
     if len(r) != n:
         raise SystemExit(f"--start-from {src_tag}: its bed has {len(r)} spheres, not --n {n}")
+    dest.parent.mkdir(parents=True, exist_ok=True)
     write_bed(Bed(x=x, r=r, species=np.asarray(species, dtype=int)), dest,
               {"die_bottom": bottom, "die_height": gap, "jammed": 1, "rho": rho,
                "source": str(res)})
     return dest.name, bottom, gap
+
+
+def _bed_die(bed):
+    """(bottom, gap) of a bed file written by jammed_bed."""
+    import h5py
+    with h5py.File(bed, "r") as f:
+        return float(f["bed"].attrs["die_bottom"]), float(f["bed"].attrs["die_height"])
 
 
 def main(argv=None):
@@ -128,14 +136,14 @@ def main(argv=None):
         return 0
     if args.fresh and wd.exists():
         shutil.rmtree(wd)
-    wd.mkdir(parents=True, exist_ok=True)
-    out.mkdir(parents=True, exist_ok=True)
-    scene = wd / "scene.toml"
     start = None
-    if args.start_from:
+    if args.start_from:   # before any folder is made: a wrong TAG leaves nothing behind
         bed = wd / "jammed_bed.h5"
         start = ((bed.name, *_bed_die(bed)) if bed.exists()
                  else jammed_bed(args.start_from, bed, args.n))
+    wd.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    scene = wd / "scene.toml"
     text = scene_toml(args.n, args.nu, args.model, args.steps, args.seed, args.every, start)
     resume = (run_dir / "summary.csv").exists() and scene.exists() and scene.read_text() == text
     scene.write_text(text)
@@ -179,12 +187,6 @@ def main(argv=None):
     if rows:
         report(run_dir, wd, out, env)
     return 0
-
-
-def _bed_die(bed):
-    import h5py
-    with h5py.File(bed, "r") as f:
-        return float(f["bed"].attrs["die_bottom"]), float(f["bed"].attrs["die_height"])
 
 
 def _tail(path, nbytes=4096):

@@ -40,6 +40,7 @@ def nonlocal_coefficients(E, nu, R):
 
 
 def nonlocal_compliance_at(s, b0, b1, b2):
+    """c(theta) from the terms of nonlocal_coefficients."""
     c = b0 / s
     c += b1
     c += b2 * s
