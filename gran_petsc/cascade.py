@@ -76,15 +76,18 @@ class Cascade:
         # FIRE follows the rearrangement on the coupled forces (gamma_NL re-solved, warm, at
         # every iteration): with gamma_NL frozen it lands where the coupled residual is still
         # large and the method fails again (-gran_fallback_nonlocal frozen: the cheap variant)
-        frozen = gopt.get_str("gran_fallback_nonlocal") == "frozen"
-        coupled = not hertz and not frozen
-        self.system.nl_frozen = not coupled
-        try:
-            # near a rearrangement the coupled Newton step fails even from a residual of
-            # 1e-3 (bench/README.md): FIRE converges all the way, the method only checks
-            fb = self._fire(to_ftol=coupled)
-        finally:
-            self.system.nl_frozen = False
+        mode = "hertz" if hertz else gopt.get_str("gran_fallback_nonlocal")
+        if mode == "outer":
+            fb = self._fire_outer(nl)
+        else:
+            coupled = mode == "coupled"
+            self.system.nl_frozen = not coupled
+            try:
+                # near a rearrangement the coupled Newton step fails even from a residual of
+                # 1e-3 (bench/README.md): FIRE converges all the way, the method only checks
+                fb = self._fire(to_ftol=coupled)
+            finally:
+                self.system.nl_frozen = False
         if not hertz:
             again = self.solve_with(self.solver)
         elif fb.converged and self.polish_max_it > 0:
@@ -138,6 +141,30 @@ class Cascade:
         finally:
             x_fire.destroy()
         return res
+
+    def _fire_outer(self, nl):
+        """Nonlocal FIRE fallback as the paper's Algorithm 1: FIRE with gamma_NL frozen
+        (Hertz-cheap iterations) to -gran_ftol, then gamma_NL solved at the result; again
+        until the coupled force balance holds (at most -gran_nl_max_outer rounds)."""
+        sysm, its = self.system, 0
+        for _ in range(gopt.get_int("gran_nl_max_outer")):
+            ev = sysm.evaluate()                # gamma_NL solved at x (warm start)
+            if not ev.finite:
+                return SolveResult(False, "DIVERGED_NONLOCAL_FOLD", its, 0, float("nan"))
+            if ev.residual < self.solver.ftol:
+                return SolveResult(True, "outer CONVERGED_FORCE_BALANCE", its, 0,
+                                   ev.residual)
+            sysm.nl_frozen = True
+            try:
+                fb = self._fire(to_ftol=True)
+            finally:
+                sysm.nl_frozen = False
+            its += fb.iterations
+            if not fb.converged:
+                return SolveResult(False, f"outer: {fb.reason}", its, 0, fb.residual)
+        ev = sysm.evaluate()
+        return SolveResult(ev.residual < self.solver.ftol, "DIVERGED_NONLOCAL_OUTER", its, 0,
+                           ev.residual)
 
     def _fire(self, to_ftol):
         """The FIRE fallback: to -gran_fallback_ftol, or (to_ftol) all the way to the

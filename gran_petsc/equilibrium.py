@@ -458,6 +458,7 @@ class Fire:
         self.eq = eq
         self.mass = gopt.get_str("gran_fire_mass")
         self.restart = gopt.get_int("gran_fire_restart")
+        self.nl_every = gopt.get_int("gran_fire_nl_every")
 
     def getSolution(self):
         return self.eq.system.X
@@ -501,62 +502,74 @@ class Fire:
             dt_max = 10 * dt0
         dt_min = 0.02 * dt0
         v, dt, alpha, n_pos = self._at_rest(sysm.n_owned, dt0)
-        it = 0
-        while True:
-            r = eq._reason(it)
-            if r != 0:
-                return r == 1, STOP_REASON[r], it, 0
-            if self.restart and it and it % self.restart == 0:
-                # from rest: where FIRE crawls through a rearrangement with a small dt it
-                # often converges fast after a restart (40,000 spheres, one step: 11,069
-                # iterations against 22,961; bench/README.md "FIRE restarted from rest")
-                v, dt, alpha, n_pos = self._at_rest(sysm.n_owned, dt0)
-            ev = sysm.evaluate()
-            if self.mass == "stiffness":
-                m = self._masses(ev, kbar)
-            f = -ev.grad
-            a = f / m
-            x = sysm.X.getArray()            # owned rows, writable view
-            # one reduction for the three dot products (mixing in the mass metric), one for
-            # the two maxima
-            P, vv, aa, ksum, kcnt = part.sum_array([np.vdot(f, v), np.vdot(v * m, v),
-                                                    np.vdot(a * m, a), *self._kbar_terms(ev)])
-            if kcnt > 0:
-                kbar = ksum / kcnt   # one iteration late: no extra reduction
-            if P > 0:
-                n_pos += 1
-                if n_pos > self.N_DELAY:
-                    dt = min(dt * self.F_INC, dt_max)
-                    alpha *= self.F_ALPHA
-                v = (1 - alpha) * v + alpha * (np.sqrt(vv / aa) if aa > 0 else 0.0) * a
-            else:
-                n_pos = 0
-                dt = max(dt * self.F_DEC, dt_min)
-                alpha = self.ALPHA0
-                x -= 0.5 * dt * v.ravel()     # half step back (FIRE 2.0)
-                v[:] = 0.0
-            v += dt * a
-            step = dt * v
-            # the list holds while nothing moved more than margin/2 (neighbors.py): rebuild
-            # only when the next evaluation would be past it.  The step clipped by the global
-            # maximum is shorter than the one clipped by this rank's, so the larger of the
-            # displacements before and after the latter bounds it, and one reduction serves
-            # the clip and the bound (the former test, displacement before the step + 2 dmax,
-            # rebuilt a 40,000 bed at rho 0.68 194 times in 2,000 iterations, this one 131)
-            big = np.abs(step).max(initial=0.0)
-            nl = sysm.contacts.nl
-            xo = x.reshape(-1, 3)
-            # before the step: the evaluation's, unless FIRE just stepped back
-            moved = max(ev.moved if P > 0 else nl.max_displacement(xo),
-                        nl.max_displacement(xo + step * min(1.0, dmax / big) if big > 0 else xo))
-            big, moved = part.max_array([big, moved])
-            if big > dmax:
-                step *= dmax / big
-            x += step.ravel()
-            del x, xo
-            if moved > 0.5 * sysm.margin:
-                sysm.rebuild()
-            it += 1
+        nlm = sysm.nonlocal_model
+        # coupled nonlocal: gamma_NL re-solved every lag-th iteration, held in between
+        lag = self.nl_every if nlm is not None and nlm.active and not sysm.nl_frozen else 1
+        try:
+            it = 0
+            while True:
+                if lag > 1:
+                    sysm.nl_frozen = it % lag != 0
+                r = eq._reason(it)
+                if r == 1 and sysm.nl_frozen:
+                    sysm.nl_frozen = False   # the balance counts with gamma_NL solved at x
+                    r = eq._reason(it)
+                if r != 0:
+                    return r == 1, STOP_REASON[r], it, 0
+                if self.restart and it and it % self.restart == 0:
+                    # from rest: where FIRE crawls through a rearrangement with a small dt it
+                    # often converges fast after a restart (40,000 spheres, one step: 11,069
+                    # iterations against 22,961; bench/README.md "FIRE restarted from rest")
+                    v, dt, alpha, n_pos = self._at_rest(sysm.n_owned, dt0)
+                ev = sysm.evaluate()
+                if self.mass == "stiffness":
+                    m = self._masses(ev, kbar)
+                f = -ev.grad
+                a = f / m
+                x = sysm.X.getArray()            # owned rows, writable view
+                # one reduction for the three dot products (mixing in the mass metric), one for
+                # the two maxima
+                P, vv, aa, ksum, kcnt = part.sum_array([np.vdot(f, v), np.vdot(v * m, v),
+                                                        np.vdot(a * m, a), *self._kbar_terms(ev)])
+                if kcnt > 0:
+                    kbar = ksum / kcnt   # one iteration late: no extra reduction
+                if P > 0:
+                    n_pos += 1
+                    if n_pos > self.N_DELAY:
+                        dt = min(dt * self.F_INC, dt_max)
+                        alpha *= self.F_ALPHA
+                    v = (1 - alpha) * v + alpha * (np.sqrt(vv / aa) if aa > 0 else 0.0) * a
+                else:
+                    n_pos = 0
+                    dt = max(dt * self.F_DEC, dt_min)
+                    alpha = self.ALPHA0
+                    x -= 0.5 * dt * v.ravel()     # half step back (FIRE 2.0)
+                    v[:] = 0.0
+                v += dt * a
+                step = dt * v
+                # the list holds while nothing moved more than margin/2 (neighbors.py): rebuild
+                # only when the next evaluation would be past it.  The step clipped by the global
+                # maximum is shorter than the one clipped by this rank's, so the larger of the
+                # displacements before and after the latter bounds it, and one reduction serves
+                # the clip and the bound (the former test, displacement before the step + 2 dmax,
+                # rebuilt a 40,000 bed at rho 0.68 194 times in 2,000 iterations, this one 131)
+                big = np.abs(step).max(initial=0.0)
+                nl = sysm.contacts.nl
+                xo = x.reshape(-1, 3)
+                # before the step: the evaluation's, unless FIRE just stepped back
+                moved = max(ev.moved if P > 0 else nl.max_displacement(xo),
+                            nl.max_displacement(xo + step * min(1.0, dmax / big) if big > 0 else xo))
+                big, moved = part.max_array([big, moved])
+                if big > dmax:
+                    step *= dmax / big
+                x += step.ravel()
+                del x, xo
+                if moved > 0.5 * sysm.margin:
+                    sysm.rebuild()
+                it += 1
+        finally:
+            if lag > 1:
+                sysm.nl_frozen = False
 
 
 class Lbfgs:

@@ -38,9 +38,11 @@ GRAN_OPTIONS = {
     "gran_fallback_max_it": ("20000", "FIRE iterations per fallback (3x when FIRE goes on to "
                              "-gran_ftol: after a failed polish, or when it stopped short)"),
     "gran_fallback_nonlocal": ("coupled", "nonlocal: FIRE fallback on the coupled forces "
-                               "(gamma_NL solved each iteration, FIRE converges to "
-                               "-gran_ftol, 3x -gran_fallback_max_it iterations) or frozen "
-                               "(gamma_NL fixed, to -gran_fallback_ftol)"),
+                               "(gamma_NL solved every -gran_fire_nl_every iterations, FIRE "
+                               "converges to -gran_ftol, 3x -gran_fallback_max_it "
+                               "iterations), outer (FIRE with gamma_NL frozen to -gran_ftol, "
+                               "then gamma_NL solved, repeated: at most -gran_nl_max_outer "
+                               "rounds) or frozen (gamma_NL fixed, to -gran_fallback_ftol)"),
     "gran_jam_fire_max_it": ("20000", "jamming: FIRE iterations per relaxation of the "
                              "approach; a relaxation that needs more is decided by its "
                              "pressure (README, Jamming); the jammed state is solved as a "
@@ -52,6 +54,9 @@ GRAN_OPTIONS = {
                        "stiffness: FIRE preconditioned by diag K) or unit"),
     "gran_fire_restart": ("5000", "FIRE starts again from rest (v = 0, dt and alpha reset) "
                           "every this many iterations; 0: never"),
+    "gran_fire_nl_every": ("10", "nonlocal, coupled FIRE: gamma_NL re-solved every this many "
+                           "iterations, held in between (Hertz-cheap); the force balance "
+                           "is always checked with gamma_NL solved at x"),
     "gran_lbfgs_m": ("10", "lbfgs: curvature pairs kept"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
     "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),
@@ -91,9 +96,9 @@ CHECKS = {
     "gran_jam_predictor": ("affine", "none"), "gran_fallback": ("fire", "none"),
     "gran_fallback_ftol": ("real", *POSITIVE), "gran_fallback_max_it": ("int", 1, False),
     "gran_step_start": ("fire", "method"), "gran_polish_max_it": ("int", *NONNEG),
-    "gran_fallback_nonlocal": ("coupled", "frozen"),
+    "gran_fallback_nonlocal": ("coupled", "frozen", "outer"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
-    "gran_fire_restart": ("int", *NONNEG),
+    "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),
     "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),
     "gran_mat_type": ("auto", "aij", "baij"), "gran_monitor": "bool",

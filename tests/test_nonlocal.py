@@ -332,20 +332,30 @@ tolerance = 1e-7
 
 def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
     """When Newton-Krylov fails (here: crippled to one iteration), FIRE on the coupled forces
-    (gamma_NL re-solved every iteration) converges to the same equilibrium; FIRE with gamma_NL
-    frozen does not get there (it hands back where the coupled residual is still large)."""
+    (gamma_NL re-solved every 10th iteration and held between, or every iteration) converges
+    to the same equilibrium.  Frozen FIRE solves alternating with gamma_NL solves (outer)
+    converge to a coupled equilibrium too, here another one of the non-unique set near
+    jamming (p_top 6.96 against 7.56 MPa), so only its balance is checked (the punch
+    forces balance: frictionless walls).  FIRE with gamma_NL frozen once does not get there
+    (it hands back where the coupled residual is still large)."""
     scene = bed500_scene(0.6201, 1, """[model]
 contact = "nonlocal"
 """)
     ref, _ = run_scene(tmp_path, scene, out="ref", timeout=600)
-    fb, _ = run_scene(tmp_path, scene, out="fb", timeout=600,
-                      extra=("-gran_nl_max_it", "1", "-gran_max_cuts", "0"))
-    r, f = read_summary(ref), read_summary(fb)
-    assert len(f) == 2 and all(float(row["residual"]) < 1e-6 for row in f)
-    assert int(f[1]["newton_its"]) > int(r[1]["newton_its"])   # the fallback did the work
-    for a, b in zip(r, f):
-        for key in ("p_top", "p_bottom", "p_wall"):
-            assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5)
+    r = read_summary(ref)
+    crippled = ("-gran_nl_max_it", "1", "-gran_max_cuts", "0")
+    for name, extra in (("fb", ()), ("every1", ("-gran_fire_nl_every", "1")),
+                        ("outer", ("-gran_fallback_nonlocal", "outer"))):
+        fb, _ = run_scene(tmp_path, scene, out=name, timeout=600, extra=crippled + extra)
+        f = read_summary(fb)
+        assert len(f) == 2 and all(float(row["residual"]) < 1e-6 for row in f)
+        assert int(f[1]["newton_its"]) > int(r[1]["newton_its"])   # the fallback did the work
+        for a, b in zip(r, f):
+            assert float(b["p_top"]) == pytest.approx(float(b["p_bottom"]), rel=1e-6), name
+            if name == "outer":
+                continue
+            for key in ("p_top", "p_bottom", "p_wall"):
+                assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5), name
     _, p = run_scene(tmp_path, scene, out="frozen", timeout=600, check=False,
                      extra=("-gran_nl_max_it", "1", "-gran_max_cuts", "0",
                             "-gran_fallback_nonlocal", "frozen"))
