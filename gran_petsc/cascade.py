@@ -73,12 +73,13 @@ class Cascade:
             res = self.solve_with(self.solver)
         if res.converged or self.fallback is None:
             return res
-        # FIRE follows the rearrangement on the coupled forces (gamma_NL re-solved, warm, at
-        # every iteration): with gamma_NL frozen it lands where the coupled residual is still
-        # large and the method fails again (-gran_fallback_nonlocal frozen: the cheap variant)
+        # FIRE follows the rearrangement on the coupled forces (gamma_NL re-solved, warm,
+        # every -gran_fire_nl_every iterations): with gamma_NL frozen once it lands where the
+        # coupled residual is still large and the method fails again (-gran_fallback_nonlocal
+        # frozen); outer: frozen FIRE solves and gamma_NL solves in turn
         mode = "hertz" if hertz else gopt.get_str("gran_fallback_nonlocal")
         if mode == "outer":
-            fb = self._fire_outer(nl)
+            fb = self._fire_outer()
         else:
             coupled = mode == "coupled"
             self.system.nl_frozen = not coupled
@@ -142,7 +143,7 @@ class Cascade:
             x_fire.destroy()
         return res
 
-    def _fire_outer(self, nl):
+    def _fire_outer(self):
         """Nonlocal FIRE fallback as the paper's Algorithm 1: FIRE with gamma_NL frozen
         (Hertz-cheap iterations) to -gran_ftol, then gamma_NL solved at the result; again
         until the coupled force balance holds (at most -gran_nl_max_outer rounds)."""
@@ -163,8 +164,9 @@ class Cascade:
             if not fb.converged:
                 return SolveResult(False, f"outer: {fb.reason}", its, 0, fb.residual)
         ev = sysm.evaluate()
-        return SolveResult(ev.residual < self.solver.ftol, "DIVERGED_NONLOCAL_OUTER", its, 0,
-                           ev.residual)
+        ok = ev.residual < self.solver.ftol
+        return SolveResult(ok, "outer CONVERGED_FORCE_BALANCE" if ok else
+                           "DIVERGED_NONLOCAL_OUTER", its, 0, ev.residual)
 
     def _fire(self, to_ftol):
         """The FIRE fallback: to -gran_fallback_ftol, or (to_ftol) all the way to the

@@ -448,7 +448,9 @@ class Fire:
     stiffnesses span decades).  dt starts at 0.2 and is at most 1 (M^-1 K has eigenvalues of
     order 1).  "unit": unit masses, dt0 = 0.2/sqrt(k_max), at most 10 dt0.  No particle
     moves more than 0.02 mean radii per iteration.  Every -gran_fire_restart iterations FIRE
-    starts again from rest.
+    starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is re-solved every
+    -gran_fire_nl_every iterations and held in between; convergence is accepted only with
+    gamma_NL solved at the final x.
     """
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99

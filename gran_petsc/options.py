@@ -74,7 +74,8 @@ GRAN_OPTIONS = {
     "gran_lm_merit": ("energy", "lm: acceptance merit, energy (with gamma_NL frozen) or "
                       "residual (sum of squared net forces)"),
     "gran_lm_debug": (None, "lm: print every trial step (lambda, ratio)"),
-    "gran_nl_max_outer": ("50", "nonlocal, -gran_nl_solver outer: max gamma_NL updates"),
+    "gran_nl_max_outer": ("50", "nonlocal, -gran_nl_solver outer and -gran_fallback_nonlocal "
+                          "outer: max gamma_NL updates"),
     "gran_nl_max_it": ("50", "nonlocal, -gran_nl_solver jfnk: Newton iterations per attempt"),
     "gran_nl_max_sweeps": ("200", "max gamma_NL fixed-point sweeps per evaluation"),
     "gran_nl_solver": ("jfnk", "nonlocal x-solve: jfnk (SNES newtonls, matrix-free Jacobian "
