@@ -144,29 +144,21 @@ class Cascade:
         return res
 
     def _fire_outer(self):
-        """Nonlocal FIRE fallback as the paper's Algorithm 1: FIRE with gamma_NL frozen
-        (Hertz-cheap iterations) to -gran_ftol, then gamma_NL solved at the result; again
-        until the coupled force balance holds (at most -gran_nl_max_outer rounds)."""
-        sysm, its = self.system, 0
-        for _ in range(gopt.get_int("gran_nl_max_outer")):
-            ev = sysm.evaluate()                # gamma_NL solved at x (warm start)
-            if not ev.finite:
-                return SolveResult(False, "DIVERGED_NONLOCAL_FOLD", its, 0, float("nan"))
-            if ev.residual < self.solver.ftol:
-                return SolveResult(True, "outer CONVERGED_FORCE_BALANCE", its, 0,
-                                   ev.residual)
-            sysm.nl_frozen = True
-            try:
-                fb = self._fire(to_ftol=True)
-            finally:
-                sysm.nl_frozen = False
-            its += fb.iterations
-            if not fb.converged:
-                return SolveResult(False, f"outer: {fb.reason}", its, 0, fb.residual)
-        ev = sysm.evaluate()
-        ok = ev.residual < self.solver.ftol
-        return SolveResult(ok, "outer CONVERGED_FORCE_BALANCE" if ok else
-                           "DIVERGED_NONLOCAL_OUTER", its, 0, ev.residual)
+        """Nonlocal FIRE fallback as the paper's Algorithm 1 (Equilibrium._solve_coupled with
+        FIRE as the x-solver): FIRE with gamma_NL frozen (Hertz-cheap iterations) to
+        -gran_ftol, then gamma_NL solved at the result; again until the coupled force
+        balance holds (at most -gran_nl_max_outer rounds)."""
+        fb = self.fallback
+        saved = fb.ftol, fb.max_it
+        fb.ftol, fb.max_it = self.solver.ftol, 3 * fb.max_it
+        t = time.perf_counter()
+        try:
+            res = fb._solve_coupled(self.system.nonlocal_model)
+        finally:
+            fb.ftol, fb.max_it = saved
+        self.stages.append(("fire outer", self.solver.ftol, res.iterations,
+                            time.perf_counter() - t, res.converged))
+        return res
 
     def _fire(self, to_ftol):
         """The FIRE fallback: to -gran_fallback_ftol, or (to_ftol) all the way to the
