@@ -233,8 +233,10 @@ class Equilibrium:
             lin += res.linear_iterations
             if not res.converged:
                 return SolveResult(False, res.reason, its, lin, sysm.evaluate().residual)
-        ev = sysm.evaluate()
-        return SolveResult(False, "DIVERGED_NONLOCAL_OUTER", its, lin, ev.residual)
+        ev = sysm.evaluate()     # the last round's gamma_NL solve may have balanced it
+        ok = ev.finite and ev.residual < self.ftol
+        return SolveResult(ok, res.reason if ok else "DIVERGED_NONLOCAL_OUTER", its, lin,
+                           ev.residual)
 
     def _solve_once(self) -> SolveResult:
         self.set_operators()
