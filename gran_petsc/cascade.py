@@ -34,14 +34,15 @@ class Cascade:
         self.log_stages = gopt.get_bool("gran_log_stages")
         self.stages = []   # (method, ftol, iterations, seconds, converged) of the last solve
 
-    def solve_with(self, solver):
-        """Solve; when the solver stalls at the edge of the Verlet skin, rebuild and go on.
-        A solver that rebuilds the list itself stops only at its budget: a retry would hand
-        it another one (FIRE: up to 50x -gran_fallback_max_it)."""
+    def solve_with(self, solver, solve=None):
+        """Solve (solver.solve, or the given solve of it); when the solver stalls at the edge
+        of the Verlet skin, rebuild and go on.  A solver that rebuilds the list itself stops
+        only at its budget: a retry would hand it another one (FIRE: up to 50x
+        -gran_fallback_max_it)."""
         t, its = time.perf_counter(), 0
         retry = not solver.rebuilds_itself
         for _ in range(self.max_rebuilds):
-            res = solver.solve()
+            res = (solve or solver.solve)()
             its += res.iterations
             if (res.converged or not retry
                     or self.system.displacement_since_build() < 0.25 * self.system.margin):
@@ -78,17 +79,13 @@ class Cascade:
         # coupled residual is still large and the method fails again (-gran_fallback_nonlocal
         # frozen); outer: frozen FIRE solves and gamma_NL solves in turn
         mode = "hertz" if hertz else gopt.get_str("gran_fallback_nonlocal")
-        if mode == "outer":
-            fb = self._fire_outer()
-        else:
-            coupled = mode == "coupled"
-            self.system.nl_frozen = not coupled
-            try:
-                # near a rearrangement the coupled Newton step fails even from a residual of
-                # 1e-3 (bench/README.md): FIRE converges all the way, the method only checks
-                fb = self._fire(to_ftol=coupled)
-            finally:
-                self.system.nl_frozen = False
+        self.system.nl_frozen = mode == "frozen"
+        try:
+            # near a rearrangement the coupled Newton step fails even from a residual of
+            # 1e-3 (bench/README.md): FIRE converges all the way, the method only checks
+            fb = self._fire(to_ftol=mode in ("coupled", "outer"), outer=mode == "outer")
+        finally:
+            self.system.nl_frozen = False
         if not hertz:
             again = self.solve_with(self.solver)
         elif fb.converged and self.polish_max_it > 0:
@@ -143,31 +140,17 @@ class Cascade:
             x_fire.destroy()
         return res
 
-    def _fire_outer(self):
-        """Nonlocal FIRE fallback as the paper's Algorithm 1 (Equilibrium._solve_coupled with
-        FIRE as the x-solver): FIRE with gamma_NL frozen (Hertz-cheap iterations) to
-        -gran_ftol, then gamma_NL solved at the result; again until the coupled force
-        balance holds (at most -gran_nl_max_outer rounds)."""
-        fb = self.fallback
-        saved = fb.ftol, fb.max_it
-        fb.ftol, fb.max_it = self.solver.ftol, 3 * fb.max_it
-        t = time.perf_counter()
-        try:
-            res = fb._solve_coupled(self.system.nonlocal_model)
-        finally:
-            fb.ftol, fb.max_it = saved
-        self.stages.append(("fire outer", self.solver.ftol, res.iterations,
-                            time.perf_counter() - t, res.converged))
-        return res
-
-    def _fire(self, to_ftol):
+    def _fire(self, to_ftol, outer=False):
         """The FIRE fallback: to -gran_fallback_ftol, or (to_ftol) all the way to the
-        method's tolerance with 3x the iterations."""
+        method's tolerance with 3x the iterations.  outer: the paper's Algorithm 1 with FIRE
+        as the x-solver (Equilibrium._solve_coupled: FIRE with gamma_NL frozen, then gamma_NL
+        solved, again until the coupled balance holds; at most -gran_nl_max_outer rounds)."""
         fb = self.fallback
         saved = fb.ftol, fb.max_it
         if to_ftol:
             fb.ftol, fb.max_it = self.solver.ftol, 3 * fb.max_it
+        nl = self.system.nonlocal_model
         try:
-            return self.solve_with(fb)
+            return self.solve_with(fb, (lambda: fb._solve_coupled(nl)) if outer else None)
         finally:
             fb.ftol, fb.max_it = saved
