@@ -79,6 +79,19 @@ class Cascade:
         # coupled residual is still large and the method fails again (-gran_fallback_nonlocal
         # frozen); outer: frozen FIRE solves and gamma_NL solves in turn
         mode = "hertz" if hertz else gopt.get_str("gran_fallback_nonlocal")
+        pre = None
+        if mode == "hertz-first":
+            # the Hertz equilibrium first, solved as a Hertz step is (FIRE, then the method);
+            # the coupled FIRE then starts from it: near jamming the rearrangement is
+            # Hertz's, and the nonlocal correction from it is small (40,000 spheres, step 0
+            # from the Hertz jammed state: 7,285 coupled FIRE iterations; bench/README.md)
+            nl = self.system.nonlocal_model
+            nl.active = False
+            try:
+                pre = self._solve()
+            finally:
+                nl.active = True
+            mode = "coupled"
         self.system.nl_frozen = mode == "frozen"
         try:
             # near a rearrangement the coupled Newton step fails even from a residual of
@@ -108,6 +121,10 @@ class Cascade:
         its = res.iterations + fb.iterations
         lin = res.linear_iterations + again.linear_iterations
         reason = f"{res.reason}; fire {fb.reason}; {again.reason}"
+        if pre is not None:
+            its += pre.iterations
+            lin += pre.linear_iterations
+            reason = f"{res.reason}; hertz first {'converged' if pre.converged else pre.reason}; fire {fb.reason}; {again.reason}"
         if not again.converged and hertz:
             # right after jamming (5,000 spheres, rho 0.61) LM does not polish FIRE's 1e-3
             # state: each step sets off another rearrangement; FIRE goes all the way

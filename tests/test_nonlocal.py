@@ -345,7 +345,8 @@ contact = "nonlocal"
     r = read_summary(ref)
     crippled = ("-gran_nl_max_it", "1", "-gran_max_cuts", "0")
     for name, extra in (("fb", ()), ("every1", ("-gran_fire_nl_every", "1")),
-                        ("outer", ("-gran_fallback_nonlocal", "outer"))):
+                        ("outer", ("-gran_fallback_nonlocal", "outer")),
+                        ("hertzfirst", ("-gran_fallback_nonlocal", "hertz-first"))):
         fb, _ = run_scene(tmp_path, scene, out=name, timeout=600, extra=crippled + extra)
         f = read_summary(fb)
         assert len(f) == 2 and all(float(row["residual"]) < 1e-6 for row in f)
