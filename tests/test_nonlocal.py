@@ -332,8 +332,8 @@ tolerance = 1e-7
 
 def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
     """When Newton-Krylov fails (here: crippled to one iteration), FIRE on the coupled forces
-    (gamma_NL re-solved every 10th iteration and held between, or every iteration) converges
-    to the same equilibrium.  Frozen FIRE solves alternating with gamma_NL solves (outer)
+    (gamma_NL re-solved every 10th iteration and held between, or every iteration, or after
+    the Hertz equilibrium was solved first: hertz-first) converges to the same equilibrium.  Frozen FIRE solves alternating with gamma_NL solves (outer)
     converge to a coupled equilibrium too, here another one of the non-unique set near
     jamming (p_top 6.96 against 7.56 MPa), so only its balance is checked (the punch
     forces balance: frictionless walls).  FIRE with gamma_NL frozen once does not get there
