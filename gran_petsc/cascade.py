@@ -6,9 +6,9 @@ polishes with at most -gran_polish_max_it iterations (default 0: FIRE from rest 
 -gran_ftol, the method checks).  Otherwise the method first; if it fails, FIRE follows the
 rearrangement to within -gran_fallback_ftol and the method polishes from there (Hertz: with
 that budget).  If the polish fails, FIRE converges to -gran_ftol (3x -gran_fallback_max_it)
-and the method checks.  Nonlocal, when the method fails: by default (-gran_fallback_nonlocal
-hertz-first) the Hertz equilibrium first, solved as above, then FIRE on the coupled forces
-from it to -gran_ftol, and the method checks.
+and the method checks.  Nonlocal, when the method fails: FIRE on the coupled forces to
+-gran_ftol (-gran_fallback_nonlocal coupled), or first the Hertz equilibrium, solved as above,
+and the coupled FIRE from it (hertz-first), and the method checks.
 """
 
 from __future__ import annotations

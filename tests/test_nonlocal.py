@@ -332,8 +332,8 @@ tolerance = 1e-7
 
 def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
     """When Newton-Krylov fails (here: crippled to one iteration), FIRE on the coupled forces
-    from the Hertz equilibrium (the default, hertz-first) or from the step's start (coupled;
-    gamma_NL re-solved every 10th iteration and held between, or every iteration) converges
+    from the step's start (the default, coupled: gamma_NL re-solved every 10th iteration and
+    held between, or every iteration) or from the Hertz equilibrium (hertz-first) converges
     to the same equilibrium.  Frozen FIRE solves alternating with gamma_NL solves (outer)
     converge to a coupled equilibrium too, here another one of the non-unique set near
     jamming (p_top 6.96 against 7.56 MPa), so only its balance is checked (the punch
@@ -345,9 +345,8 @@ contact = "nonlocal"
     ref, _ = run_scene(tmp_path, scene, out="ref", timeout=600)
     r = read_summary(ref)
     crippled = ("-gran_nl_max_it", "1", "-gran_max_cuts", "0")
-    coupled = ("-gran_fallback_nonlocal", "coupled")
-    for name, extra in (("fb", ()), ("coupled", coupled),
-                        ("every1", coupled + ("-gran_fire_nl_every", "1")),
+    for name, extra in (("fb", ()), ("every1", ("-gran_fire_nl_every", "1")),
+                        ("hertzfirst", ("-gran_fallback_nonlocal", "hertz-first")),
                         ("outer", ("-gran_fallback_nonlocal", "outer"))):
         fb, _ = run_scene(tmp_path, scene, out=name, timeout=600, extra=crippled + extra)
         f = read_summary(fb)
