@@ -85,8 +85,8 @@ class Cascade:
         if mode == "hertz-first":
             # the Hertz equilibrium first, solved as a Hertz step is (FIRE, then the method);
             # the coupled FIRE then starts from it: near jamming the rearrangement is
-            # Hertz's, and the nonlocal correction from it is small (40,000 spheres, step 0
-            # from the Hertz jammed state: 7,285 coupled FIRE iterations; bench/README.md)
+            # Hertz's, and the nonlocal correction from it is mostly short (40,000 spheres,
+            # steps 1-3: 2,461-8,279 coupled FIRE iterations; bench/README.md)
             nl = self.system.nonlocal_model
             nl.active = False
             try:
@@ -126,7 +126,8 @@ class Cascade:
         if pre is not None:
             its += pre.iterations
             lin += pre.linear_iterations
-            reason = f"{res.reason}; hertz first {'converged' if pre.converged else pre.reason}; fire {fb.reason}; {again.reason}"
+            first = "converged" if pre.converged else pre.reason
+            reason = f"{res.reason}; hertz first {first}; fire {fb.reason}; {again.reason}"
         if not again.converged and hertz:
             # right after jamming (5,000 spheres, rho 0.61) LM does not polish FIRE's 1e-3
             # state: each step sets off another rearrangement; FIRE goes all the way
