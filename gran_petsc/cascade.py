@@ -122,12 +122,12 @@ class Cascade:
                                 "not polished (FIRE short of its tolerance)", 0, 0, fb.residual)
         its = res.iterations + fb.iterations
         lin = res.linear_iterations + again.linear_iterations
-        reason = f"{res.reason}; fire {fb.reason}; {again.reason}"
+        first = ""
         if pre is not None:
             its += pre.iterations
             lin += pre.linear_iterations
-            first = "converged" if pre.converged else pre.reason
-            reason = f"{res.reason}; hertz first {first}; fire {fb.reason}; {again.reason}"
+            first = f"hertz first {'converged' if pre.converged else pre.reason}; "
+        reason = f"{res.reason}; {first}fire {fb.reason}; {again.reason}"
         if not again.converged and hertz:
             # right after jamming (5,000 spheres, rho 0.61) LM does not polish FIRE's 1e-3
             # state: each step sets off another rearrangement; FIRE goes all the way
