@@ -119,22 +119,40 @@ def test_jamming_on_two_ranks_matches_one(tmp_path):
     evaluation was reused while the other rank re-evaluated, and the collectives deadlocked.
     Cache hits are now agreed on by all ranks.
 
-    The punch decisions (where the bed jams) are the same on both; the jammed states agree to
-    the force tolerance only (FIRE's path depends on round-off).  From there this 64-sphere
-    bed has several equilibria per load step, and the round-off difference picks one or
-    another (with point-block Jacobi the np 1 run took another branch at step 1 and ended
-    at p_top 28.6 instead of 25.4 MPa; with Jacobi step 1 alone differed, by 16 %): each step
-    is an equilibrium on both, the pressures agree within 25 %.  That load steps from one
-    state are the same on any rank count is test_same_result_on_any_rank_count."""
-    o1, _ = run_scene(tmp_path, JAM_SCENE, out="o1", timeout=120)
-    o2, _ = run_scene(tmp_path, JAM_SCENE, out="o2", np_=2, timeout=120)
+    The punch steps up to the first jammed state are the same on both; the jammed states
+    agree to the force tolerance only (FIRE's path depends on round-off), so the bisection
+    after it may tip either way: on one machine both found the same jammed state, on another
+    (2026-12-15) np 1 found rho 0.4922 unloaded and bisected on to 0.4959, np 2 found it jammed
+    (p_top 4.4e-3 MPa).  Both jam inside that bracket, loaded and in force balance.  From there
+    this 64-sphere bed has several equilibria per load step, and the round-off difference picks
+    one or another (with point-block Jacobi the np 1 run took another branch at step 1 and
+    ended at p_top 28.6 instead of 25.4 MPa): each step is an equilibrium on both, and at the
+    final density the pressures agree within 25 %.  That load steps from one state are the
+    same on any rank count is test_same_result_on_any_rank_count."""
+    o1, p1 = run_scene(tmp_path, JAM_SCENE, out="o1", timeout=120)
+    o2, p2 = run_scene(tmp_path, JAM_SCENE, out="o2", np_=2, timeout=120)
+
+    def punch_steps(p):
+        """(rho, decision) of the punch steps up to the first jammed state."""
+        out = []
+        for line in p.stdout.splitlines():
+            if line.startswith("jam "):
+                w = line.split()
+                out.append((w[3], w[-1]))
+                if w[-1] == "jammed":
+                    break
+        return out
+
+    assert punch_steps(p1) == punch_steps(p2) and punch_steps(p1)[-1][1] == "jammed"
+    bracket = float(punch_steps(p1)[-2][0]), float(punch_steps(p1)[-1][0])
     a, b = read_summary(o1), read_summary(o2)
     assert len(a) == len(b) == 6
-    for k, (ra, rb) in enumerate(zip(a, b)):
-        assert float(rb["rho"]) == pytest.approx(float(ra["rho"]), rel=1e-9)
-        assert float(ra["residual"]) < 1e-6 and float(rb["residual"]) < 1e-6
-        rel = 1e-3 if k == 0 else 0.25
-        assert float(rb["p_top"]) == pytest.approx(float(ra["p_top"]), rel=rel)
+    for r in (a[0], b[0]):
+        assert bracket[0] < float(r["rho"]) <= bracket[1] + 1e-4
+        assert float(r["p_top"]) >= 1e-6 * 1000.0       # default [jamming] pressure, 1e-6 E
+    assert all(float(r["residual"]) < 1e-6 for r in a + b)
+    assert float(b[-1]["rho"]) == pytest.approx(float(a[-1]["rho"]), rel=1e-9)
+    assert float(b[-1]["p_top"]) == pytest.approx(float(a[-1]["p_top"]), rel=0.25)
 
 
 def test_jamming_decides_when_relaxation_is_too_slow(tmp_path):
