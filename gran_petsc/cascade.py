@@ -1,14 +1,14 @@
 """One equilibrium at fixed walls: the run's method and the FIRE fallback, in which order.
 
 Used by every full solve: each load step (loading.Compaction) and the jammed state
-(jamming.jam).  Hertz (-gran_step_start fire): FIRE to -gran_fallback_ftol, then the method
-polishes with at most -gran_polish_max_it iterations (default 0: FIRE from rest goes on to
--gran_ftol, the method checks).  Otherwise the method first; if it fails, FIRE follows the
-rearrangement to within -gran_fallback_ftol and the method polishes from there (Hertz: with
-that budget).  If the polish fails, FIRE converges to -gran_ftol (3x -gran_fallback_max_it)
-and the method checks.  Nonlocal, when the method fails: FIRE on the coupled forces to
--gran_ftol (-gran_fallback_nonlocal coupled), or first the Hertz equilibrium, solved as above,
-and the coupled FIRE from it (hertz-first), and the method checks.
+(jamming.jam).  -gran_step_start fire (default): FIRE first; otherwise the method first and
+FIRE when it fails.  Hertz: FIRE follows the rearrangement to -gran_fallback_ftol, then the
+method polishes with at most -gran_polish_max_it iterations (default 0: FIRE from rest goes on
+to -gran_ftol, the method checks).  Nonlocal: FIRE on the coupled forces to -gran_ftol
+(-gran_fallback_nonlocal coupled; with -gran_polish_max_it > 0 to -gran_fallback_ftol and
+the method polishes), or first the Hertz equilibrium, solved as above, and the coupled FIRE
+from it (hertz-first), and the method checks.  If a polish fails, FIRE converges to
+-gran_ftol (3x -gran_fallback_max_it) and the method checks.
 """
 
 from __future__ import annotations
@@ -67,10 +67,12 @@ class Cascade:
     def _solve(self) -> SolveResult:
         nl = self.system.nonlocal_model
         hertz = nl is None or not nl.active
-        if self.fire_first and self.fallback is not None and hertz:
+        if self.fire_first and self.fallback is not None:
             # Hertz: FIRE to -gran_fallback_ftol, then the method polishes: 1.4x faster than
             # the method first over a 5,000-sphere study's steps 1-44, 2.2x on a 40,000-sphere
-            # step (bench/README.md); LM crawls through the rearrangements of most steps
+            # step (bench/README.md); LM crawls through the rearrangements of most steps.
+            # Nonlocal: Newton-Krylov first took 8-33x FIRE's time on a step, then failed
+            # (1,000 spheres; bench/README.md, "Nonlocal steps start with FIRE")
             res = SolveResult(False, "fire first", 0, 0, float("nan"))
         else:
             res = self.solve_with(self.solver)
@@ -95,23 +97,27 @@ class Cascade:
                 nl.active = True
             mode = "coupled"
         self.system.nl_frozen = mode == "frozen"
+        # -gran_polish_max_it > 0 (Hertz, nonlocal coupled): FIRE to -gran_fallback_ftol, the
+        # method polishes with that budget; otherwise (coupled, outer) FIRE converges all the
+        # way and the method only checks
+        polish = self.polish_max_it > 0 and mode in ("hertz", "coupled")
         try:
-            # near a rearrangement the coupled Newton step fails even from a residual of
-            # 1e-3 (bench/README.md): FIRE converges all the way, the method only checks
-            fb = self._fire(to_ftol=mode in ("coupled", "outer"), outer=mode == "outer")
+            fb = self._fire(to_ftol=mode in ("coupled", "outer") and not polish,
+                            outer=mode == "outer")
         finally:
             self.system.nl_frozen = False
-        if not hertz:
-            again = self.solve_with(self.solver)
-        elif fb.converged and self.polish_max_it > 0:
-            # -gran_polish_max_it > 0: LM polishes a settled state in a few iterations but
-            # crawls for hundreds through a rearrangement; the budget tells them apart
+        if polish and fb.converged:
+            # LM polishes a settled state in a few iterations but crawls for hundreds through
+            # a rearrangement; JFNK likewise (1,000-sphere study: 2-4 iterations on 55 of 82
+            # solves, 17 not in 10); the budget tells them apart
             saved = self.solver.max_it
             self.solver.max_it = min(saved, self.polish_max_it)
             try:
                 again = self.solve_with(self.solver)
             finally:
                 self.solver.max_it = saved
+        elif not hertz and not polish:
+            again = self.solve_with(self.solver)
         else:
             # FIRE from rest goes on to the tolerance, the method checks: when FIRE stopped
             # short of -gran_fallback_ftol, still in the rearrangement, where LM crawls, and
@@ -128,7 +134,7 @@ class Cascade:
             lin += pre.linear_iterations
             first = f"hertz first {'converged' if pre.converged else pre.reason}; "
         reason = f"{res.reason}; {first}fire {fb.reason}; {again.reason}"
-        if not again.converged and hertz:
+        if not again.converged and (hertz or polish):
             # right after jamming (5,000 spheres, rho 0.61) LM does not polish FIRE's 1e-3
             # state: each step sets off another rearrangement; FIRE goes all the way
             its += again.iterations

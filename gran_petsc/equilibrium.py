@@ -104,7 +104,10 @@ class Equilibrium:
         # as the preconditioner of a matrix-free Jacobian, the positive semi-definite K
         # (no geometric term) is the robust choice; the Jacobian itself stays exact
         mf = self.prefix and PETSc.Options().getBool(self.prefix + "snes_mf_operator", False)
-        self.system.assemble(X, self.shift, mat=P, geometric=False if mf else None)
+        # shifted: a particle with fewer than three contacts has a singular 3x3 block, on
+        # which ILU stopped at once (zero pivot), so every Newton-Krylov solve failed
+        shift = max(self.shift, gopt.get_real("gran_jfnk_pc_shift")) if mf else self.shift
+        self.system.assemble(X, shift, mat=P, geometric=False if mf else None)
         if J != P:
             J.assemble()
 
@@ -204,7 +207,7 @@ class Equilibrium:
         self.nl_eq.ftol, self.nl_eq.f_unloaded = self.ftol, self.f_unloaded
         # Newton converges in a few iterations or not at all (a rearrangement): hand over
         # to the FIRE fallback early
-        self.nl_eq.max_it = gopt.get_int("gran_nl_max_it")
+        self.nl_eq.max_it = min(gopt.get_int("gran_nl_max_it"), self.max_it)   # (a polish caps it)
         return self.nl_eq.solve()
 
     def _solve_coupled(self, nl) -> SolveResult:

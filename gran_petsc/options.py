@@ -26,19 +26,21 @@ GRAN_OPTIONS = {
                        "equilibrium)"),
     "gran_fallback": ("fire", "when the method fails on a step: fire (FIRE follows the "
                       "rearrangement, then the method polishes) or none"),
-    "gran_step_start": ("fire", "how a Hertz load step starts: fire (FIRE to "
-                        "-gran_fallback_ftol, then the method polishes: -gran_polish_max_it) "
-                        "or method (the method first, FIRE only when it fails); nonlocal steps "
-                        "start with the method"),
-    "gran_polish_max_it": ("0", "Hertz, once FIRE reached -gran_fallback_ftol: the method "
-                           "polishes with at most this many iterations; if that is not enough "
-                           "(a crawl through a rearrangement), or with 0, FIRE from rest goes "
-                           "on to -gran_ftol and the method checks"),
+    "gran_step_start": ("fire", "how a load step starts: fire (Hertz: FIRE to "
+                        "-gran_fallback_ftol, then the method polishes: -gran_polish_max_it; "
+                        "nonlocal: FIRE on the coupled forces to -gran_ftol, or as "
+                        "-gran_fallback_nonlocal says, and the method checks) or method (the "
+                        "method first, FIRE only when it fails)"),
+    "gran_polish_max_it": ("0", "once FIRE reached -gran_fallback_ftol (Hertz, nonlocal "
+                           "coupled): the method polishes with at most this many iterations; "
+                           "if that is not enough (a crawl through a rearrangement), or with "
+                           "0, FIRE from rest goes on to -gran_ftol and the method checks"),
     "gran_fallback_ftol": ("1e-3", "force residual FIRE aims for before handing back"),
     "gran_fallback_max_it": ("20000", "FIRE iterations per fallback (3x when FIRE goes on to "
                              "-gran_ftol: after a failed polish, or when it stopped short)"),
-    "gran_fallback_nonlocal": ("coupled", "nonlocal, when the method fails: coupled (FIRE on "
-                               "the coupled forces from the step's start: gamma_NL solved every "
+    "gran_fallback_nonlocal": ("coupled", "nonlocal, the FIRE stage (a step's start, or when "
+                               "the method fails): coupled (FIRE on the coupled forces from "
+                               "the step's start: gamma_NL solved every "
                                "-gran_fire_nl_every iterations, FIRE converges to -gran_ftol, 3x "
                                "-gran_fallback_max_it iterations), hertz-first (the Hertz "
                                "equilibrium first, solved as a Hertz step is, then coupled FIRE "
@@ -80,6 +82,9 @@ GRAN_OPTIONS = {
     "gran_nl_max_outer": ("50", "nonlocal, -gran_nl_solver outer and -gran_fallback_nonlocal "
                           "outer: max gamma_NL updates"),
     "gran_nl_max_it": ("50", "nonlocal, -gran_nl_solver jfnk: Newton iterations per attempt"),
+    "gran_jfnk_pc_shift": ("1e-2", "nonlocal, -gran_nl_solver jfnk: diagonal shift of its "
+                           "preconditioner K, in mean contact stiffness (keeps ILU defined "
+                           "where particles have fewer than three contacts)"),
     "gran_nl_max_sweeps": ("200", "max gamma_NL fixed-point sweeps per evaluation"),
     "gran_nl_solver": ("jfnk", "nonlocal x-solve: jfnk (SNES newtonls, matrix-free Jacobian "
                        "of the coupled residual, K as preconditioner; options -gran_nl_x_*), "
@@ -110,7 +115,8 @@ CHECKS = {
     "gran_lm_lambda0": ("real", *POSITIVE), "gran_lm_lambda_min": ("real", *POSITIVE),
     "gran_lm_merit": ("energy", "residual"), "gran_lm_debug": "bool",
     "gran_nl_max_outer": ("int", 1, False), "gran_nl_max_it": ("int", 1, False),
-    "gran_nl_max_sweeps": ("int", 1, False), "gran_nl_solver": ("jfnk", "outer", "method"),
+    "gran_nl_max_sweeps": ("int", 1, False), "gran_jfnk_pc_shift": ("real", *NONNEG),
+    "gran_nl_solver": ("jfnk", "outer", "method"),
     "gran_nl_method": ("picard", "anderson", "ngmres"), "gran_nl_anderson_m": ("int", 1, False),
 }
 # options of our sub-solvers (PETSc objects with these prefixes), passed through to PETSc

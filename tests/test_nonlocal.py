@@ -2,6 +2,7 @@
 lateral contacts loaded through gamma_NL, the fold, and rank-count invariance."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -331,24 +332,32 @@ tolerance = 1e-7
 
 
 def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
-    """When Newton-Krylov fails (here: crippled to one iteration), FIRE on the coupled forces
-    from the step's start (the default, coupled: gamma_NL re-solved every 10th iteration and
-    held between, or every iteration) or from the Hertz equilibrium (hertz-first) converges
-    to the same equilibrium.  Frozen FIRE solves alternating with gamma_NL solves (outer)
-    converge to a coupled equilibrium too, here another one of the non-unique set near
-    jamming (p_top 6.96 against 7.56 MPa), so only its balance is checked (the punch
-    forces balance: frictionless walls).  FIRE with gamma_NL frozen once does not get there
-    (it hands back where the coupled residual is still large)."""
+    """Newton-Krylov alone (the method first, no fallback) converges the step: its
+    preconditioner K stays defined with particles that have fewer than three contacts
+    (their 3x3 blocks are singular; ILU failed at once on them).  A load step started by
+    FIRE on the coupled forces (the default), or polished by Newton-Krylov from FIRE's 1e-3
+    (-gran_polish_max_it), reaches the same equilibrium.  When Newton-Krylov fails (here:
+    crippled to one iteration), FIRE on the coupled forces from the step's start (coupled:
+    gamma_NL re-solved every 10th iteration and held between, or every iteration) or from
+    the Hertz equilibrium (hertz-first) converges to the same equilibrium.  Frozen FIRE
+    solves alternating with gamma_NL solves (outer) converge to a coupled equilibrium too,
+    here another one of the non-unique set near jamming (p_top 6.96 against 7.56 MPa), so
+    only its balance is checked (the punch forces balance: frictionless walls).  FIRE with
+    gamma_NL frozen once does not get there (it hands back where the coupled residual is
+    still large)."""
     scene = bed500_scene(0.6201, 1, """[model]
 contact = "nonlocal"
 """)
-    ref, _ = run_scene(tmp_path, scene, out="ref", timeout=600)
+    method = ("-gran_step_start", "method")
+    ref, _ = run_scene(tmp_path, scene, out="ref", timeout=600,
+                       extra=method + ("-gran_fallback", "none", "-gran_max_cuts", "0"))
     r = read_summary(ref)
-    crippled = ("-gran_nl_max_it", "1", "-gran_max_cuts", "0")
-    for name, extra in (("fb", ()), ("every1", ("-gran_fire_nl_every", "1")),
-                        ("hertzfirst", ("-gran_fallback_nonlocal", "hertz-first")),
-                        ("outer", ("-gran_fallback_nonlocal", "outer"))):
-        fb, _ = run_scene(tmp_path, scene, out=name, timeout=600, extra=crippled + extra)
+    crippled = method + ("-gran_nl_max_it", "1", "-gran_max_cuts", "0")
+    for name, extra in (("default", ()), ("polish", ("-gran_polish_max_it", "10")),
+                        ("fb", crippled), ("every1", crippled + ("-gran_fire_nl_every", "1")),
+                        ("hertzfirst", crippled + ("-gran_fallback_nonlocal", "hertz-first")),
+                        ("outer", crippled + ("-gran_fallback_nonlocal", "outer"))):
+        fb, _ = run_scene(tmp_path, scene, out=name, timeout=600, extra=extra)
         f = read_summary(fb)
         assert len(f) == 2 and all(float(row["residual"]) < 1e-6 for row in f)
         assert int(f[1]["newton_its"]) > int(r[1]["newton_its"])   # the fallback did the work
@@ -359,8 +368,7 @@ contact = "nonlocal"
             for key in ("p_top", "p_bottom", "p_wall"):
                 assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5), name
     _, p = run_scene(tmp_path, scene, out="frozen", timeout=600, check=False,
-                     extra=("-gran_nl_max_it", "1", "-gran_max_cuts", "0",
-                            "-gran_fallback_nonlocal", "frozen"))
+                     extra=crippled + ("-gran_fallback_nonlocal", "frozen"))
     assert p.returncode != 0 and "did not converge" in p.stderr
 
 
@@ -392,3 +400,45 @@ contact = "nonlocal"
     for r in rows:
         assert float(r["residual"]) < 1e-6
         assert float(r["p_top"]) == pytest.approx(float(r["p_bottom"]), rel=1e-5)
+
+
+def test_newton_krylov_preconditioner_survives_singular_blocks(tmp_path):
+    """Newton-Krylov alone (the method first, no fallback) converges a jammed 1,000-sphere
+    bed's nonlocal equilibrium and a small step from it.  Particles with fewer than three
+    loaded contacts have singular 3x3 blocks of K; ILU stopped at a zero pivot on them, so
+    every Newton-Krylov solve failed before its first iteration and FIRE did all the work,
+    unseen (until -gran_jfnk_pc_shift).  Without the shift this bed still fails: it does hold
+    such a block."""
+    bed = Path(__file__).parent / "data" / "bed_jammed_1000.csv"
+    scene = f"""
+[material]
+E = 7000.0
+nu = 0.35
+[particles]
+file = "{bed}"
+[die]
+radius = 1.462008869106433
+bottom = -1.3877787807814457e-17
+height = 2.0649957397798664
+final_density = 0.59
+[load]
+steps = 1
+[model]
+contact = "nonlocal"
+"""
+    alone = ("-gran_step_start", "method", "-gran_fallback", "none", "-gran_max_cuts", "0",
+             "-gran_log_stages")
+    out, p = run_scene(tmp_path, scene, extra=alone, timeout=300)
+    rows = read_summary(out)
+    stages = [ln for ln in p.stdout.splitlines() if ln.startswith("  stages: ")]
+    assert len(rows) == len(stages) == 2
+    for row, line in zip(rows, stages):
+        its = int(row["newton_its"])
+        assert 0 < its < 50 and float(row["residual"]) < 1e-6
+        assert line == f"  stages: lm to 1e-06: {its} its " + line.split(" its ")[1]
+        assert "not converged" not in line and "fire" not in line
+        assert float(row["p_top"]) == pytest.approx(float(row["p_bottom"]), rel=1e-6)
+    _, p = run_scene(tmp_path, scene, out="noshift", check=False, timeout=300,
+                     extra=alone + ("-gran_jfnk_pc_shift", "0"))
+    assert p.returncode != 0
+    assert "load step 0 did not converge" in p.stderr and "DIVERGED_LINE_SEARCH" in p.stderr
