@@ -214,7 +214,7 @@ def run(scene_arg, out, resume=False, overwrite=False):
                             f"(steps 0-{first - 1} complete)")
         log(f"gran-petsc: {bed.n} particles on {comm.size} rank(s), "
                         f"{len(walls)} walls, model {scene.model['contact']}, "
-                        f"solver {solver.method}; results in {out}")
+                        f"solver {solver.label}; results in {out}")
         if die is not None:
             log(f"  die radius {die.radius} mm, rho {path.rho0:.4f} -> "
                             f"{path.rho_final:.4f} in {path.steps} steps")

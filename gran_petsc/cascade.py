@@ -50,7 +50,7 @@ class Cascade:
                     or self.system.displacement_since_build() < 0.25 * self.system.margin):
                 break
             self.system.rebuild()
-        self.stages.append((solver.method, solver.ftol, its, time.perf_counter() - t,
+        self.stages.append((solver.label, solver.ftol, its, time.perf_counter() - t,
                             res.converged))
         res.iterations = its
         return res

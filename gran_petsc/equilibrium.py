@@ -188,6 +188,16 @@ class Equilibrium:
         else:
             self.solver.setHessian(self._jacobian, K, K)
 
+    @property
+    def label(self) -> str:
+        """What solve() runs, for logs: the method, or jfnk where a nonlocal solve goes to
+        Newton-Krylov."""
+        nl = self.system.nonlocal_model
+        if (nl is not None and nl.active and self.coupling == "outer" and self.kind != "fire"
+                and gopt.get_str("gran_nl_solver") == "jfnk"):
+            return "jfnk"
+        return self.method
+
     def solve(self) -> SolveResult:
         nl = self.system.nonlocal_model
         if nl is None or not nl.active or self.coupling == "full" or self.kind == "fire":

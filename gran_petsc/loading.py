@@ -141,10 +141,10 @@ class Compaction:
                 raise SolverFailure(
                     f"load step {step} did not converge after {cuts - 1} increment cuts "
                     f"(rho {self.path.rho(trial):.6g}, force residual {res.residual:.3e} > "
-                    f"tolerance, {self.solver.method}: {res.reason}); converged steps are "
+                    f"tolerance, {self.solver.label}: {res.reason}); converged steps are "
                     f"kept, last complete step {step - 1}")
             inc *= 0.5
-            self.log(f"  step {step}: {self.solver.method} {res.reason} (residual "
+            self.log(f"  step {step}: {self.solver.label} {res.reason} (residual "
                      f"{res.residual:.2e}); retrying with increment 1/{2**cuts}")
 
     def _maybe_switch(self, step, res, its):

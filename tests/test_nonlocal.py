@@ -435,7 +435,7 @@ contact = "nonlocal"
     for row, line in zip(rows, stages):
         its = int(row["newton_its"])
         assert 0 < its < 50 and float(row["residual"]) < 1e-6
-        assert line == f"  stages: lm to 1e-06: {its} its " + line.split(" its ")[1]
+        assert line == f"  stages: jfnk to 1e-06: {its} its " + line.split(" its ")[1]
         assert "not converged" not in line and "fire" not in line
         assert float(row["p_top"]) == pytest.approx(float(row["p_bottom"]), rel=1e-6)
     _, p = run_scene(tmp_path, scene, out="noshift", check=False, timeout=300,
