@@ -7,8 +7,9 @@ method polishes with at most -gran_polish_max_it iterations (default 0: FIRE fro
 to -gran_ftol, the method checks).  Nonlocal: FIRE on the coupled forces to -gran_ftol
 (-gran_fallback_nonlocal coupled; with -gran_polish_max_it > 0 to -gran_fallback_ftol and
 the method polishes), or first the Hertz equilibrium, solved as above, and the coupled FIRE
-from it (hertz-first), and the method checks.  If a polish fails, FIRE converges to
--gran_ftol (3x -gran_fallback_max_it) and the method checks.
+from it (hertz-first), and the method checks (not when FIRE stopped short: the step fails).
+If a polish fails, FIRE converges to -gran_ftol (3x -gran_fallback_max_it) and the method
+checks.
 """
 
 from __future__ import annotations
@@ -116,8 +117,14 @@ class Cascade:
                 again = self.solve_with(self.solver)
             finally:
                 self.solver.max_it = saved
-        elif not hertz and not polish:
+        elif not hertz and not polish and (fb.converged or mode == "frozen"):
             again = self.solve_with(self.solver)
+        elif not hertz and not polish:
+            # coupled FIRE short of -gran_ftol: Newton-Krylov from there did not rescue the
+            # step and cost more than FIRE (5,000 spheres, step 1: 100 iterations, 289 s, the
+            # residual from 2.8e-4 to 8.6e-2); the increment is cut instead
+            again = SolveResult(False, "not checked (FIRE short of its tolerance)", 0, 0,
+                                fb.residual)
         else:
             # FIRE from rest goes on to the tolerance, the method checks: when FIRE stopped
             # short of -gran_fallback_ftol, still in the rearrangement, where LM crawls, and
@@ -152,9 +159,13 @@ class Cascade:
     def _check(self, fb):
         """The method from FIRE's state; unconverged, the lower residual of the two stays
         (a jammed state pushed further starts from it: at 40,000 spheres LM can end far
-        above FIRE's residual)."""
+        above FIRE's residual).  Nonlocal, unconverged: not Newton-Krylov (see _solve)."""
         if fb.converged:
             return self.solve_with(self.solver)
+        nl = self.system.nonlocal_model
+        if nl is not None and nl.active:
+            return SolveResult(False, "not checked (FIRE short of its tolerance)", 0, 0,
+                               fb.residual)
         x_fire = self.system.X.copy()
         try:
             res = self.solve_with(self.solver)

@@ -442,3 +442,22 @@ contact = "nonlocal"
                      extra=alone + ("-gran_jfnk_pc_shift", "0"))
     assert p.returncode != 0
     assert "load step 0 did not converge" in p.stderr and "DIVERGED_LINE_SEARCH" in p.stderr
+
+
+def test_unconverged_coupled_fire_is_not_handed_to_newton_krylov(tmp_path):
+    """Where the coupled FIRE stops short of the tolerance (here: a budget of 30 iterations),
+    the step fails at once, with FIRE's residual, and the increment would be cut: Newton-
+    Krylov from there did not rescue a step and cost more than FIRE (5,000 spheres: 100
+    iterations, 289 s, the residual from 2.8e-4 to 8.6e-2)."""
+    scene = bed500_scene(0.6201, 1, """[model]
+contact = "nonlocal"
+""")
+    _, p = run_scene(tmp_path, scene, check=False, timeout=300,
+                     extra=("-gran_fallback_max_it", "10", "-gran_max_cuts", "0",
+                            "-gran_log_stages"))
+    assert p.returncode != 0
+    assert "did not converge" in p.stderr
+    assert "not checked (FIRE short of its tolerance)" in p.stderr
+    stages = [ln for ln in p.stdout.splitlines() if ln.startswith("  stages: ")]
+    assert stages[-1].startswith("  stages: fire to 1e-06: 30 its ")
+    assert stages[-1].endswith("(not converged)") and "jfnk" not in stages[-1]
