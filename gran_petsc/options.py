@@ -38,16 +38,15 @@ GRAN_OPTIONS = {
     "gran_fallback_ftol": ("1e-3", "force residual FIRE aims for before handing back"),
     "gran_fallback_max_it": ("20000", "FIRE iterations per fallback (3x when FIRE goes on to "
                              "-gran_ftol: after a failed polish, or when it stopped short)"),
-    "gran_fallback_nonlocal": ("coupled", "nonlocal, the FIRE stage (a step's start, or when "
-                               "the method fails): coupled (FIRE on the coupled forces from "
-                               "the step's start: gamma_NL solved every "
-                               "-gran_fire_nl_every iterations, FIRE converges to -gran_ftol, 3x "
-                               "-gran_fallback_max_it iterations), hertz-first (the Hertz "
-                               "equilibrium first, solved as a Hertz step is, then coupled FIRE "
-                               "from it: near jamming at 40,000 spheres), outer (FIRE with "
-                               "gamma_NL frozen to -gran_ftol, then gamma_NL solved, repeated: at "
-                               "most -gran_nl_max_outer rounds) or frozen (gamma_NL fixed, to "
-                               "-gran_fallback_ftol)"),
+    "gran_fallback_nonlocal": ("hertz-first", "nonlocal, the FIRE stage (a step's start, or "
+                               "when the method fails): hertz-first (the Hertz equilibrium "
+                               "first, solved as a Hertz step is, then coupled FIRE from it), "
+                               "coupled (FIRE on the coupled forces from the step's start: "
+                               "gamma_NL solved every -gran_fire_nl_every iterations, FIRE "
+                               "converges to -gran_ftol, 3x -gran_fallback_max_it iterations), "
+                               "outer (FIRE with gamma_NL frozen to -gran_ftol, then gamma_NL "
+                               "solved, repeated: at most -gran_nl_max_outer rounds) or frozen "
+                               "(gamma_NL fixed, to -gran_fallback_ftol)"),
     "gran_jam_fire_max_it": ("20000", "jamming: FIRE iterations per relaxation of the "
                              "approach; a relaxation that needs more is decided by its "
                              "pressure (README, Jamming); the jammed state is solved as a "
@@ -105,7 +104,7 @@ CHECKS = {
     "gran_jam_predictor": ("affine", "none"), "gran_fallback": ("fire", "none"),
     "gran_fallback_ftol": ("real", *POSITIVE), "gran_fallback_max_it": ("int", 1, False),
     "gran_step_start": ("fire", "method"), "gran_polish_max_it": ("int", *NONNEG),
-    "gran_fallback_nonlocal": ("coupled", "hertz-first", "frozen", "outer"),
+    "gran_fallback_nonlocal": ("hertz-first", "coupled", "frozen", "outer"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
     "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),

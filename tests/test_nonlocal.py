@@ -335,11 +335,12 @@ def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
     """Newton-Krylov alone (the method first, no fallback) converges the step: its
     preconditioner K stays defined with particles that have fewer than three contacts
     (their 3x3 blocks are singular; ILU failed at once on them).  A load step started by
-    FIRE on the coupled forces (the default), or polished by Newton-Krylov from FIRE's 1e-3
+    FIRE from the step's Hertz equilibrium (the default, hertz-first) or on the coupled forces
+    from the step's start (coupled), or polished by Newton-Krylov from FIRE's 1e-3
     (-gran_polish_max_it), reaches the same equilibrium.  When Newton-Krylov fails (here:
-    crippled to one iteration), FIRE on the coupled forces from the step's start (coupled:
-    gamma_NL re-solved every 10th iteration and held between, or every iteration) or from
-    the Hertz equilibrium (hertz-first) converges to the same equilibrium.  Frozen FIRE
+    crippled to one iteration, the method first), FIRE on the coupled forces (gamma_NL
+    re-solved every 10th iteration and held between, or every iteration) or from the Hertz
+    equilibrium converges to the same equilibrium.  Frozen FIRE
     solves alternating with gamma_NL solves (outer) converge to a coupled equilibrium too,
     here another one of the non-unique set near jamming (p_top 6.96 against 7.56 MPa), so
     only its balance is checked (the punch forces balance: frictionless walls).  FIRE with
@@ -353,9 +354,12 @@ contact = "nonlocal"
                        extra=method + ("-gran_fallback", "none", "-gran_max_cuts", "0"))
     r = read_summary(ref)
     crippled = method + ("-gran_nl_max_it", "1", "-gran_max_cuts", "0")
-    for name, extra in (("default", ()), ("polish", ("-gran_polish_max_it", "10")),
-                        ("fb", crippled), ("every1", crippled + ("-gran_fire_nl_every", "1")),
-                        ("hertzfirst", crippled + ("-gran_fallback_nonlocal", "hertz-first")),
+    coupled = ("-gran_fallback_nonlocal", "coupled")
+    for name, extra in (("default", ()), ("coupled", coupled),
+                        ("polish", coupled + ("-gran_polish_max_it", "10")),
+                        ("fb", crippled + coupled),
+                        ("every1", crippled + coupled + ("-gran_fire_nl_every", "1")),
+                        ("hertzfirst", crippled),
                         ("outer", crippled + ("-gran_fallback_nonlocal", "outer"))):
         fb, _ = run_scene(tmp_path, scene, out=name, timeout=600, extra=extra)
         f = read_summary(fb)
@@ -454,7 +458,7 @@ contact = "nonlocal"
 """)
     _, p = run_scene(tmp_path, scene, check=False, timeout=300,
                      extra=("-gran_fallback_max_it", "10", "-gran_max_cuts", "0",
-                            "-gran_log_stages"))
+                            "-gran_fallback_nonlocal", "coupled", "-gran_log_stages"))
     assert p.returncode != 0
     assert "did not converge" in p.stderr
     assert "not checked (FIRE short of its tolerance)" in p.stderr
