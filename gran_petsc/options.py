@@ -28,8 +28,9 @@ GRAN_OPTIONS = {
                       "rearrangement, then the method polishes) or none"),
     "gran_step_start": ("fire", "how a load step starts: fire (Hertz: FIRE to "
                         "-gran_fallback_ftol, then the method polishes: -gran_polish_max_it; "
-                        "nonlocal: FIRE on the coupled forces to -gran_ftol, or as "
-                        "-gran_fallback_nonlocal says, and the method checks) or method (the "
+                        "nonlocal: as -gran_fallback_nonlocal says, by default the Hertz "
+                        "equilibrium, then FIRE on the coupled forces to -gran_ftol; the "
+                        "method checks) or method (the "
                         "method first, FIRE only when it fails)"),
     "gran_polish_max_it": ("0", "once FIRE reached -gran_fallback_ftol (Hertz, nonlocal "
                            "coupled): the method polishes with at most this many iterations; "
