@@ -21,6 +21,11 @@ from gran_petsc.equilibrium import Equilibrium, SolveResult
 from gran_petsc.parallel import log
 
 
+def _not_checked(fb) -> SolveResult:
+    """Nonlocal: a coupled FIRE short of -gran_ftol is not handed to Newton-Krylov."""
+    return SolveResult(False, "not checked (FIRE short of its tolerance)", 0, 0, fb.residual)
+
+
 class Cascade:
     def __init__(self, system, solver, fallback=None):
         """fallback: "fire" or "none"; default -gran_fallback (the jamming always has FIRE)."""
@@ -123,8 +128,7 @@ class Cascade:
             # coupled FIRE short of -gran_ftol: Newton-Krylov from there did not rescue the
             # step and cost more than FIRE (5,000 spheres, step 1: 100 iterations, 289 s, the
             # residual from 2.8e-4 to 8.6e-2); the increment is cut instead
-            again = SolveResult(False, "not checked (FIRE short of its tolerance)", 0, 0,
-                                fb.residual)
+            again = _not_checked(fb)
         else:
             # FIRE from rest goes on to the tolerance, the method checks: when FIRE stopped
             # short of -gran_fallback_ftol, still in the rearrangement, where LM crawls, and
@@ -164,8 +168,7 @@ class Cascade:
             return self.solve_with(self.solver)
         nl = self.system.nonlocal_model
         if nl is not None and nl.active:
-            return SolveResult(False, "not checked (FIRE short of its tolerance)", 0, 0,
-                               fb.residual)
+            return _not_checked(fb)
         x_fire = self.system.X.copy()
         try:
             res = self.solve_with(self.solver)
