@@ -88,6 +88,7 @@ class Equilibrium:
         self.coupling = "full" if prefix else "outer"
         self.max_it = gopt.get_int("gran_max_it")
         self.shift = gopt.get_real("gran_shift")
+        self.pc_shift = gopt.get_real("gran_jfnk_pc_shift")
         self.monitor = gopt.get_bool("gran_monitor")
         self.solver = None
         self._lin_its = 0
@@ -106,7 +107,7 @@ class Equilibrium:
         mf = self.prefix and PETSc.Options().getBool(self.prefix + "snes_mf_operator", False)
         # shifted: a particle with fewer than three contacts has a singular 3x3 block, on
         # which ILU stopped at once (zero pivot), so every Newton-Krylov solve failed
-        shift = max(self.shift, gopt.get_real("gran_jfnk_pc_shift")) if mf else self.shift
+        shift = max(self.shift, self.pc_shift) if mf else self.shift
         self.system.assemble(X, shift, mat=P, geometric=False if mf else None)
         if J != P:
             J.assemble()
@@ -188,25 +189,26 @@ class Equilibrium:
         else:
             self.solver.setHessian(self._jacobian, K, K)
 
-    @property
-    def label(self) -> str:
-        """What solve() runs, for logs: the method, or jfnk where a nonlocal solve goes to
-        Newton-Krylov."""
-        nl = self.system.nonlocal_model
-        if (nl is not None and nl.active and self.coupling == "outer" and self.kind != "fire"
-                and gopt.get_str("gran_nl_solver") == "jfnk"):
-            return "jfnk"
-        return self.method
-
-    def solve(self) -> SolveResult:
+    def _route(self) -> str:
+        """How solve() solves: "once" (the method), "outer" (fixed point on gamma_NL around
+        frozen solves) or "jfnk" (Newton-Krylov on the coupled residual)."""
         nl = self.system.nonlocal_model
         if nl is None or not nl.active or self.coupling == "full" or self.kind == "fire":
-            return self._solve_once()
+            return "once"
         mode = gopt.get_str("gran_nl_solver")
-        if mode == "outer":
-            return self._solve_coupled(nl)
-        if mode == "method":
+        return {"outer": "outer", "method": "once"}.get(mode, "jfnk")
+
+    @property
+    def label(self) -> str:
+        """What solve() runs, for logs: the method, or jfnk."""
+        return "jfnk" if self._route() == "jfnk" else self.method
+
+    def solve(self) -> SolveResult:
+        route = self._route()
+        if route == "once":
             return self._solve_once()
+        if route == "outer":
+            return self._solve_coupled(self.system.nonlocal_model)
         if self.nl_eq is None:   # jfnk: Newton-Krylov on the coupled residual, K as PC
             for k, v in {"snes_type": "newtonls", "snes_mf_operator": "",
                          "snes_linesearch_type": "bt", "ksp_type": "gmres",
