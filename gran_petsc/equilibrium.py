@@ -120,7 +120,7 @@ class Equilibrium:
 
     def _reason(self, it):
         ev = self.system.evaluate(self.solver.getSolution())
-        res = ev.residual
+        res = self.last_residual = ev.residual
         if self.monitor:
             lam = getattr(self.solver, "lam", None)
             log(f"    it {it:3d}  force residual {res:.3e}  "
@@ -466,18 +466,21 @@ class Fire:
     order 1).  "unit": unit masses, dt0 = 0.2/sqrt(k_max), at most 10 dt0.  No particle
     moves more than 0.02 mean radii per iteration.  Every -gran_fire_restart iterations FIRE
     starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is re-solved every
-    -gran_fire_nl_every iterations and held in between; convergence is accepted only with
-    gamma_NL solved at the final x.
+    -gran_fire_nl_every iterations and held in between (the hold halves when the coupled
+    residual grows: see solve); convergence is accepted only with gamma_NL solved at the
+    final x.
     """
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
+    LAG_SAMPLE = 500   # iterations between the samples that tell a growing coupled residual
     rebuilds_itself = True   # the Verlet list, as it goes (the SNES/TAO solvers stall at its edge)
 
     def __init__(self, eq):
         self.eq = eq
         self.mass = gopt.get_str("gran_fire_mass")
         self.restart = gopt.get_int("gran_fire_restart")
-        self.nl_every = gopt.get_int("gran_fire_nl_every")
+        self.nl_every = self.lag_start = gopt.get_int("gran_fire_nl_every")
+        self.log_stages = gopt.get_bool("gran_log_stages")
 
     def getSolution(self):
         return self.eq.system.X
@@ -523,11 +526,12 @@ class Fire:
         v, dt, alpha, n_pos = self._at_rest(sysm.n_owned, dt0)
         nlm = sysm.nonlocal_model
         # coupled nonlocal: gamma_NL re-solved every lag-th iteration, held in between
-        lag = self.nl_every if nlm is not None and nlm.active and not sysm.nl_frozen else 1
+        lag = self.lag_start if nlm is not None and nlm.active and not sysm.nl_frozen else 1
+        held, grown = lag > 1, []   # grown: the coupled residual every LAG_SAMPLE its
         try:
             it = 0
             while True:
-                if lag > 1:
+                if held:
                     sysm.nl_frozen = it % lag != 0
                 r = eq._reason(it)
                 if r == 1 and sysm.nl_frozen:
@@ -535,6 +539,21 @@ class Fire:
                     r = eq._reason(it)
                 if r != 0:
                     return r == 1, STOP_REASON[r], it, 0
+                if lag > 1 and not sysm.nl_frozen and it >= len(grown) * self.LAG_SAMPLE:
+                    # the held gamma_NL is a delayed feedback: where the nonlocal forces are
+                    # large it can grow a mode FIRE does not damp (5,000 spheres, rho 0.88,
+                    # held 10 iterations: the coupled residual from 8e-4 to 8e-2, doubling
+                    # every ~400 iterations; held 5, 2 or 1 it converged).  Sampled every
+                    # LAG_SAMPLE iterations, a coupled residual that doubled twice in a row
+                    # halves the hold; FIRE's own transients (an avalanche near jamming:
+                    # 1e-5 to 6e-2 at once, then decaying) jump rather than grow
+                    grown.append(eq.last_residual)
+                    if len(grown) >= 3 and grown[-1] > 2 * grown[-2] > 4 * grown[-3]:
+                        lag //= 2
+                        grown[:] = [np.inf] * len(grown)   # growth counts anew
+                        sysm.nl_frozen = False
+                        if self.log_stages:
+                            log(f"  fire: gamma_NL held {lag} iterations from iteration {it}")
                 if self.restart and it and it % self.restart == 0:
                     # from rest: where FIRE crawls through a rearrangement with a small dt it
                     # often converges fast after a restart (40,000 spheres, one step: 11,069
@@ -587,8 +606,11 @@ class Fire:
                     sysm.rebuild()
                 it += 1
         finally:
-            if lag > 1:
+            if held:
                 sysm.nl_frozen = False
+                # the next solve (the next load step) holds up to twice as long: a compacted
+                # bed stays compacted, a transient taken for the mode costs a few steps
+                self.lag_start = min(2 * lag, self.nl_every)
 
 
 class Lbfgs:

@@ -60,8 +60,10 @@ GRAN_OPTIONS = {
     "gran_fire_restart": ("5000", "FIRE starts again from rest (v = 0, dt and alpha reset) "
                           "every this many iterations; 0: never"),
     "gran_fire_nl_every": ("10", "nonlocal, coupled FIRE: gamma_NL re-solved every this many "
-                           "iterations, held in between (Hertz-cheap); the force balance "
-                           "is always checked with gamma_NL solved at x"),
+                           "iterations, held in between (Hertz-cheap); the hold halves when "
+                           "the coupled residual grows (doubles twice in a row, sampled "
+                           "every 500 iterations); the force balance is always checked with gamma_NL "
+                           "solved at x"),
     "gran_lbfgs_m": ("10", "lbfgs: curvature pairs kept"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
     "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),
