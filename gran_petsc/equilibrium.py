@@ -472,7 +472,7 @@ class Fire:
     """
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
-    LAG_SAMPLE = 500   # iterations between the samples that tell a growing coupled residual
+    LAG_WINDOW = 500   # iterations per sample of the coupled residual's envelope
     rebuilds_itself = True   # the Verlet list, as it goes (the SNES/TAO solvers stall at its edge)
 
     def __init__(self, eq):
@@ -527,7 +527,8 @@ class Fire:
         nlm = sysm.nonlocal_model
         # coupled nonlocal: gamma_NL re-solved every lag-th iteration, held in between
         lag = self.lag_start if nlm is not None and nlm.active and not sysm.nl_frozen else 1
-        held, grown = lag > 1, []   # grown: the coupled residual every LAG_SAMPLE its
+        # env: the coupled residual's envelope, per LAG_WINDOW iterations from it_env
+        held, env, it_env = lag > 1, [0.0], 0
         try:
             it = 0
             while True:
@@ -539,21 +540,24 @@ class Fire:
                     r = eq._reason(it)
                 if r != 0:
                     return r == 1, STOP_REASON[r], it, 0
-                if lag > 1 and not sysm.nl_frozen and it >= len(grown) * self.LAG_SAMPLE:
+                if lag > 1 and not sysm.nl_frozen:
                     # the held gamma_NL is a delayed feedback: where the nonlocal forces are
-                    # large it can grow a mode FIRE does not damp (5,000 spheres, rho 0.88,
-                    # held 10 iterations: the coupled residual from 8e-4 to 8e-2, doubling
-                    # every ~400 iterations; held 5, 2 or 1 it converged).  Sampled every
-                    # LAG_SAMPLE iterations, a coupled residual that doubled twice in a row
-                    # halves the hold; FIRE's own transients (an avalanche near jamming:
-                    # 1e-5 to 6e-2 at once, then decaying) jump rather than grow
-                    grown.append(eq.last_residual)
-                    if len(grown) >= 3 and grown[-1] > 2 * grown[-2] > 4 * grown[-3]:
-                        lag //= 2
-                        grown[:] = [np.inf] * len(grown)   # growth counts anew
-                        sysm.nl_frozen = False
-                        if self.log_stages:
-                            log(f"  fire: gamma_NL held {lag} iterations from iteration {it}")
+                    # large it can grow an oscillation FIRE does not damp (5,000 spheres, rho
+                    # 0.86-0.88, held 10 iterations: the coupled residual's envelope from 1e-3
+                    # to 3e-2, x1.4-2.5 per 500 iterations, until each restart; held 5, 2 or
+                    # 1 it converged).  An envelope (the largest coupled residual of each
+                    # LAG_WINDOW iterations) that rose three windows in a row, by 2x in all,
+                    # halves the hold; FIRE's own transients near jamming jump, then decay
+                    if (it - it_env) // self.LAG_WINDOW >= len(env):
+                        env.append(0.0)
+                        if (len(env) >= 5 and env[-2] > env[-3] > env[-4] > env[-5]
+                                and env[-2] > 2 * env[-5]):
+                            lag //= 2
+                            env, it_env = [0.0], it   # the rise counts anew
+                            sysm.nl_frozen = False
+                            if self.log_stages:
+                                log(f"  fire: gamma_NL held {lag} iterations from iteration {it}")
+                    env[-1] = max(env[-1], eq.last_residual)
                 if self.restart and it and it % self.restart == 0:
                     # from rest: where FIRE crawls through a rearrangement with a small dt it
                     # often converges fast after a restart (40,000 spheres, one step: 11,069

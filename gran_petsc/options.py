@@ -61,8 +61,8 @@ GRAN_OPTIONS = {
                           "every this many iterations; 0: never"),
     "gran_fire_nl_every": ("10", "nonlocal, coupled FIRE: gamma_NL re-solved every this many "
                            "iterations, held in between (Hertz-cheap); the hold halves when "
-                           "the coupled residual grows (doubles twice in a row, sampled "
-                           "every 500 iterations); the force balance is always checked with gamma_NL "
+                           "the coupled residual grows (its envelope per 500 iterations "
+                           "rose three times in a row, 2x in all); the force balance is always checked with gamma_NL "
                            "solved at x"),
     "gran_lbfgs_m": ("10", "lbfgs: curvature pairs kept"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
