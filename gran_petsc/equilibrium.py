@@ -612,9 +612,10 @@ class Fire:
         finally:
             if held:
                 sysm.nl_frozen = False
-                # the next solve (the next load step) holds up to twice as long: a compacted
-                # bed stays compacted, a transient taken for the mode costs a few steps
-                self.lag_start = min(2 * lag, self.nl_every)
+                # the next solves (the next load steps) hold as long as this one ended with:
+                # a compacted bed stays compacted (5,000 spheres, rho 0.88-0.89: doubled
+                # back for each step, the hold halved again after 7,000-17,500 iterations)
+                self.lag_start = lag
 
 
 class Lbfgs:
