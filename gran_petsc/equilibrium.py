@@ -473,6 +473,7 @@ class Fire:
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
     LAG_WINDOW = 500   # iterations per sample of the coupled residual's envelope
+    LAG_STUCK = 5000   # iterations a coupled residual may stay 10x above its best
     rebuilds_itself = True   # the Verlet list, as it goes (the SNES/TAO solvers stall at its edge)
 
     def __init__(self, eq):
@@ -528,7 +529,7 @@ class Fire:
         # coupled nonlocal: gamma_NL re-solved every lag-th iteration, held in between
         lag = self.lag_start if nlm is not None and nlm.active and not sysm.nl_frozen else 1
         # env: the coupled residual's envelope, per LAG_WINDOW iterations from it_env
-        held, env, it_env = lag > 1, [0.0], 0
+        held, env, it_env, best, it_best = lag > 1, [0.0], 0, np.inf, 0
         try:
             it = 0
             while True:
@@ -548,15 +549,23 @@ class Fire:
                     # 1 it converged).  An envelope (the largest coupled residual of each
                     # LAG_WINDOW iterations) that rose three windows in a row, by 2x in all,
                     # halves the hold; FIRE's own transients near jamming jump, then decay
+                    # or (it grew fast, then stays) a coupled residual 10x a best that is
+                    # LAG_STUCK iterations old (step 92: 0.3-0.5 for 40,000 iterations)
+                    if eq.last_residual < best:
+                        best, it_best = eq.last_residual, it
                     if (it - it_env) // self.LAG_WINDOW >= len(env):
                         env.append(0.0)
-                        if (len(env) >= 5 and env[-2] > env[-3] > env[-4] > env[-5]
-                                and env[-2] > 2 * env[-5]):
+                        rising = (len(env) >= 5 and env[-2] > env[-3] > env[-4] > env[-5]
+                                  and env[-2] > 2 * env[-5])
+                        stuck = env[-2] > 10 * best and it - it_best >= self.LAG_STUCK
+                        if rising or stuck:
                             lag //= 2
                             env, it_env = [0.0], it   # the rise counts anew
+                            best, it_best = np.inf, it
                             sysm.nl_frozen = False
                             if self.log_stages:
-                                log(f"  fire: gamma_NL held {lag} iterations from iteration {it}")
+                                log(f"  fire: gamma_NL held {lag} iterations from iteration {it}"
+                                    f" ({'rising' if rising else 'stuck'})")
                     env[-1] = max(env[-1], eq.last_residual)
                 if self.restart and it and it % self.restart == 0:
                     # from rest: where FIRE crawls through a rearrangement with a small dt it
