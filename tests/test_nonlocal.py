@@ -465,3 +465,42 @@ contact = "nonlocal"
     stages = [ln for ln in p.stdout.splitlines() if ln.startswith("  stages: ")]
     assert stages[-1].startswith("  stages: fire to 1e-06: 30 its ")
     assert stages[-1].endswith("(not converged)") and "jfnk" not in stages[-1]
+
+
+def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
+    """The 5,000-sphere nonlocal study's equilibrium at rho 0.8568 (its step 79) and its next
+    increment: the coupled FIRE from the step's Hertz equilibrium, holding gamma_NL for 10
+    iterations, grows an oscillation that FIRE does not damp (the study's step 80 failed at
+    every increment cut); the hold halves and the step converges to the equilibrium that
+    gamma_NL solved at every iteration gives.  The punch forces balance (frictionless walls)."""
+    bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
+    scene = f"""
+[material]
+E = 7000.0
+nu = 0.35
+[particles]
+file = "{bed}"
+max_overlap = 0.5
+[die]
+radius = 2.5
+bottom = -2.7755575615628914e-17
+height = 2.4316308947134724
+final_density = 0.8598776335656
+[load]
+steps = 1
+[model]
+contact = "nonlocal"
+"""
+    stages = ("-gran_log_stages", "-gran_max_cuts", "0")
+    out, p = run_scene(tmp_path, scene, np_=2, extra=stages, timeout=600)
+    assert "fire: gamma_NL held 5 iterations" in p.stdout
+    ref, p1 = run_scene(tmp_path, scene, np_=2, out="every1", timeout=600,
+                        extra=stages + ("-gran_fire_nl_every", "1"))
+    assert "fire: gamma_NL held" not in p1.stdout
+    rows, ref_rows = read_summary(out), read_summary(ref)
+    assert len(rows) == len(ref_rows) == 2
+    for a, b in zip(ref_rows, rows):
+        assert float(b["residual"]) < 1e-6
+        assert float(b["p_top"]) == pytest.approx(float(b["p_bottom"]), rel=1e-6)
+        for key in ("p_top", "p_wall", "z_mean"):
+            assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5), key
