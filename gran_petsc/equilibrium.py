@@ -455,6 +455,47 @@ class LevenbergMarquardt:
                 v.destroy()
 
 
+class HoldWatch:
+    """When the coupled FIRE's gamma_NL hold should halve, from the coupled residual at each
+    re-solve.
+
+    The held gamma_NL is a delayed feedback: where the nonlocal forces are large it can grow
+    an oscillation FIRE does not damp (5,000 spheres, rho 0.86-0.88, held 10 iterations: the
+    envelope of the coupled residual from 1e-3 to 3e-2, x1.4-2.5 per 500 iterations, until
+    each restart; held 5, 2 or 1 it converged).  "rising": the envelope (the largest residual
+    of each WINDOW iterations) rose three windows in a row, by 2x in all; FIRE's own
+    transients near jamming jump, then decay.  "stuck": grown fast, it stays 10x above its
+    best for STUCK iterations (5,000 spheres, step 92: 0.3-0.5 for 40,000 iterations).  Each
+    halving starts the watch anew.  The residual is global, so every rank decides alike.
+    """
+
+    WINDOW, STUCK = 500, 5000
+
+    def __init__(self):
+        self._restart(0)
+
+    def _restart(self, it):
+        self.env, self.it_env, self.best, self.it_best = [0.0], it, np.inf, it
+
+    def update(self, it, residual):
+        """'rising' or 'stuck' when the hold should halve (and the watch restarts), else ''."""
+        if residual < self.best:
+            self.best, self.it_best = residual, it
+        env, why = self.env, ""
+        if (it - self.it_env) // self.WINDOW >= len(env):
+            env.append(0.0)   # env[-2]: the window just completed
+            if (len(env) >= 5 and env[-2] > env[-3] > env[-4] > env[-5]
+                    and env[-2] > 2 * env[-5]):
+                why = "rising"
+            elif env[-2] > 10 * self.best and it - self.it_best >= self.STUCK:
+                why = "stuck"
+            if why:
+                self._restart(it)
+                return why
+        env[-1] = max(env[-1], residual)
+        return why
+
+
 class Fire:
     """FIRE 2.0 (Guenole et al., Comput. Mater. Sci. 175 (2020) 109584) on the energy.
 
@@ -467,13 +508,11 @@ class Fire:
     moves more than 0.02 mean radii per iteration.  Every -gran_fire_restart iterations FIRE
     starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is re-solved every
     -gran_fire_nl_every iterations and held in between (the hold halves when the coupled
-    residual grows: see solve); convergence is accepted only with gamma_NL solved at the
+    residual grows: HoldWatch); convergence is accepted only with gamma_NL solved at the
     final x.
     """
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
-    LAG_WINDOW = 500   # iterations per sample of the coupled residual's envelope
-    LAG_STUCK = 5000   # iterations a coupled residual may stay 10x above its best
     rebuilds_itself = True   # the Verlet list, as it goes (the SNES/TAO solvers stall at its edge)
 
     def __init__(self, eq):
@@ -528,8 +567,7 @@ class Fire:
         nlm = sysm.nonlocal_model
         # coupled nonlocal: gamma_NL re-solved every lag-th iteration, held in between
         lag = self.lag_start if nlm is not None and nlm.active and not sysm.nl_frozen else 1
-        # env: the coupled residual's envelope, per LAG_WINDOW iterations from it_env
-        held, env, it_env, best, it_best = lag > 1, [0.0], 0, np.inf, 0
+        held, watch = lag > 1, HoldWatch()
         try:
             it = 0
             while True:
@@ -542,31 +580,13 @@ class Fire:
                 if r != 0:
                     return r == 1, STOP_REASON[r], it, 0
                 if lag > 1 and not sysm.nl_frozen:
-                    # the held gamma_NL is a delayed feedback: where the nonlocal forces are
-                    # large it can grow an oscillation FIRE does not damp (5,000 spheres, rho
-                    # 0.86-0.88, held 10 iterations: the coupled residual's envelope from 1e-3
-                    # to 3e-2, x1.4-2.5 per 500 iterations, until each restart; held 5, 2 or
-                    # 1 it converged).  An envelope (the largest coupled residual of each
-                    # LAG_WINDOW iterations) that rose three windows in a row, by 2x in all,
-                    # halves the hold; FIRE's own transients near jamming jump, then decay
-                    # or (it grew fast, then stays) a coupled residual 10x a best that is
-                    # LAG_STUCK iterations old (step 92: 0.3-0.5 for 40,000 iterations)
-                    if eq.last_residual < best:
-                        best, it_best = eq.last_residual, it
-                    if (it - it_env) // self.LAG_WINDOW >= len(env):
-                        env.append(0.0)
-                        rising = (len(env) >= 5 and env[-2] > env[-3] > env[-4] > env[-5]
-                                  and env[-2] > 2 * env[-5])
-                        stuck = env[-2] > 10 * best and it - it_best >= self.LAG_STUCK
-                        if rising or stuck:
-                            lag //= 2
-                            env, it_env = [0.0], it   # the rise counts anew
-                            best, it_best = np.inf, it
-                            sysm.nl_frozen = False
-                            if self.log_stages:
-                                log(f"  fire: gamma_NL held {lag} iterations from iteration {it}"
-                                    f" ({'rising' if rising else 'stuck'})")
-                    env[-1] = max(env[-1], eq.last_residual)
+                    why = watch.update(it, eq.last_residual)
+                    if why:
+                        lag //= 2
+                        sysm.nl_frozen = False
+                        if self.log_stages:
+                            log(f"  fire: gamma_NL held {lag} iterations from iteration {it}"
+                                f" ({why})")
                 if self.restart and it and it % self.restart == 0:
                     # from rest: where FIRE crawls through a rearrangement with a small dt it
                     # often converges fast after a restart (40,000 spheres, one step: 11,069

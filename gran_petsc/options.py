@@ -61,10 +61,10 @@ GRAN_OPTIONS = {
                           "every this many iterations; 0: never"),
     "gran_fire_nl_every": ("10", "nonlocal, coupled FIRE: gamma_NL re-solved every this many "
                            "iterations, held in between (Hertz-cheap); the hold halves, for "
-                           "the rest of the run, when the coupled residual grows (its envelope per 500 iterations "
-                           "rose three times in a row, 2x in all) or stays 10x above its "
-                           "best for 5,000 iterations; the force balance is always checked with gamma_NL "
-                           "solved at x"),
+                           "the rest of the run, when the coupled residual grows (its "
+                           "envelope per 500 iterations rose three times in a row, 2x in "
+                           "all) or stays 10x above its best for 5,000 iterations; the force "
+                           "balance is always checked with gamma_NL solved at x"),
     "gran_lbfgs_m": ("10", "lbfgs: curvature pairs kept"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
     "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),

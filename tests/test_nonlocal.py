@@ -12,6 +12,7 @@ from scipy.optimize import brentq, fsolve
 
 from gran_petsc import options as gopt
 from gran_petsc.bed import Bed
+from gran_petsc.equilibrium import HoldWatch
 from gran_petsc.laws import hertz_constant, nonlocal_compliance
 from gran_petsc.nonlocal_model import NonlocalModel
 from gran_petsc.scene import Material
@@ -465,6 +466,34 @@ contact = "nonlocal"
     stages = [ln for ln in p.stdout.splitlines() if ln.startswith("  stages: ")]
     assert stages[-1].startswith("  stages: fire to 1e-06: 30 its ")
     assert stages[-1].endswith("(not converged)") and "jfnk" not in stages[-1]
+
+
+def _watch(residuals, every=10):
+    """(iteration, reason) of each halving HoldWatch calls for along a residual history
+    sampled at every re-solve (every `every` iterations)."""
+    w, out = HoldWatch(), []
+    for it in range(0, len(residuals) * every, every):
+        why = w.update(it, residuals[it // every])
+        if why:
+            out.append((it, why))
+    return out
+
+
+def test_hold_watch_tells_a_growing_oscillation_from_a_transient():
+    """The shapes of the coupled residual met in the 5,000- and 1,000-sphere studies: an
+    oscillation of period 500 iterations whose envelope grows x1.5 per 500 (the hold's mode)
+    halves the hold within 2,500 iterations; an avalanche near jamming (1e-5 to 6e-2 at once,
+    then decaying, rising again later) never does; a residual that grew fast and stays at
+    0.4 halves it once, 5,000 iterations after its best."""
+    it = np.arange(0, 12000, 10)
+    osc = 1e-3 * 1.5 ** (it / 500) * (1.5 + np.sin(2 * np.pi * it / 500))
+    got = _watch(osc)
+    assert got and got[0][1] == "rising" and got[0][0] <= 2500
+    aval = np.where(it < 1000, 1e-5, 6e-2 * np.exp(-(it - 1000) / 400.0))
+    aval = np.maximum(aval, 1e-7) + np.where((it > 6000) & (it < 6200), 1e-2, 0.0)
+    assert _watch(aval) == []
+    stuck = np.where(it < 300, 1e-3, 0.4)
+    assert _watch(stuck) == [(5000, "stuck")]   # then its best is 0.4: no second halving
 
 
 def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
