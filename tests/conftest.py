@@ -42,24 +42,29 @@ steps = 5
 """
 
 
-def bed500_scene(final_density, steps, tail=""):
-    """The committed jammed 500-sphere bed in its die (E 7 GPa, nu 0.35); `tail` adds
-    sections such as [model] or [solver]."""
+def die_scene(bed, radius, bottom, height, final_density, steps, tail=""):
+    """A bed file of E 7 GPa, nu 0.35 spheres in a die, compacted to final_density in
+    `steps` load steps; `tail` adds sections such as [model] or [solver]."""
     return f"""
 [material]
 E = 7000.0
 nu = 0.35
 [particles]
-file = "{BED500}"
+file = "{bed}"
 max_overlap = 0.5
 [die]
-radius = 1.0
-bottom = 0.0
-height = 2.100134408602151
-final_density = {final_density}
+radius = {radius!r}
+bottom = {bottom!r}
+height = {height!r}
+final_density = {final_density!r}
 [load]
 steps = {steps}
 """ + tail
+
+
+def bed500_scene(final_density, steps, tail=""):
+    """The committed jammed 500-sphere bed in its die (see die_scene)."""
+    return die_scene(BED500, 1.0, 0.0, 2.100134408602151, final_density, steps, tail)
 
 
 def gran(*args, np_=1, timeout=300, check=True, cwd=None):

@@ -9,26 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import JAM_SCENE, read_step, read_summary, run_scene
+from conftest import JAM_SCENE, die_scene, read_step, read_summary, run_scene
 
 BED = Path(__file__).parent / "data" / "bed_500_rho072.csv"
-SCENE = f"""
-[material]
-E = 7000.0
-nu = 0.35
-[particles]
-file = "{BED}"
-max_overlap = 0.5
-[die]
-radius = 1.0
-bottom = 0.0
-height = 1.8084490740740744
-final_density = 0.726
-[load]
-steps = 3
-[solver]
+SCENE = die_scene(BED, 1.0, 0.0, 1.8084490740740744, 0.726, 3, """[solver]
 tolerance = 1e-8
-"""
+""")
 
 
 def _contacts(out, k):

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import bed500_scene, read_step, read_summary, run_scene
+from conftest import bed500_scene, die_scene, read_step, read_summary, run_scene
 from mpi4py import MPI
 from scipy.optimize import brentq, fsolve
 
@@ -21,6 +21,9 @@ from gran_petsc.walls import Cylinder, Plane
 
 gopt.apply_builtin()
 MODEL = {"nonlocal_tol": 1e-12, "auto_threshold": 0.01, "nonlocal_scale": 1.0}
+NONLOCAL = """[model]
+contact = "nonlocal"
+"""
 
 
 def c_of(theta, E, nu, R):
@@ -347,9 +350,7 @@ def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
     only its balance is checked (the punch forces balance: frictionless walls).  FIRE with
     gamma_NL frozen once does not get there (it hands back where the coupled residual is
     still large)."""
-    scene = bed500_scene(0.6201, 1, """[model]
-contact = "nonlocal"
-""")
+    scene = bed500_scene(0.6201, 1, NONLOCAL)
     method = ("-gran_step_start", "method")
     ref, _ = run_scene(tmp_path, scene, out="ref", timeout=600,
                        extra=method + ("-gran_fallback", "none", "-gran_max_cuts", "0"))
@@ -415,22 +416,8 @@ def test_newton_krylov_preconditioner_survives_singular_blocks(tmp_path):
     unseen (until -gran_jfnk_pc_shift).  Without the shift this bed still fails: it does hold
     such a block."""
     bed = Path(__file__).parent / "data" / "bed_jammed_1000.csv"
-    scene = f"""
-[material]
-E = 7000.0
-nu = 0.35
-[particles]
-file = "{bed}"
-[die]
-radius = 1.462008869106433
-bottom = -1.3877787807814457e-17
-height = 2.0649957397798664
-final_density = 0.59
-[load]
-steps = 1
-[model]
-contact = "nonlocal"
-"""
+    scene = die_scene(bed, 1.462008869106433, -1.3877787807814457e-17, 2.0649957397798664,
+                      0.59, 1, NONLOCAL)
     alone = ("-gran_step_start", "method", "-gran_fallback", "none", "-gran_max_cuts", "0",
              "-gran_log_stages")
     out, p = run_scene(tmp_path, scene, extra=alone, timeout=300)
@@ -454,9 +441,7 @@ def test_unconverged_coupled_fire_is_not_handed_to_newton_krylov(tmp_path):
     the step fails at once, with FIRE's residual, and the increment would be cut: Newton-
     Krylov from there did not rescue a step and cost more than FIRE (5,000 spheres: 100
     iterations, 289 s, the residual from 2.8e-4 to 8.6e-2)."""
-    scene = bed500_scene(0.6201, 1, """[model]
-contact = "nonlocal"
-""")
+    scene = bed500_scene(0.6201, 1, NONLOCAL)
     _, p = run_scene(tmp_path, scene, check=False, timeout=300,
                      extra=("-gran_fallback_max_it", "10", "-gran_max_cuts", "0",
                             "-gran_fallback_nonlocal", "coupled", "-gran_log_stages"))
@@ -503,23 +488,8 @@ def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
     every increment cut); the hold halves and the step converges to the equilibrium that
     gamma_NL solved at every iteration gives.  The punch forces balance (frictionless walls)."""
     bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
-    scene = f"""
-[material]
-E = 7000.0
-nu = 0.35
-[particles]
-file = "{bed}"
-max_overlap = 0.5
-[die]
-radius = 2.5
-bottom = -2.7755575615628914e-17
-height = 2.4316308947134724
-final_density = 0.8598776335656
-[load]
-steps = 1
-[model]
-contact = "nonlocal"
-"""
+    scene = die_scene(bed, 2.5, -2.7755575615628914e-17, 2.4316308947134724, 0.8598776335656,
+                      1, NONLOCAL)
     stages = ("-gran_log_stages", "-gran_max_cuts", "0")
     out, p = run_scene(tmp_path, scene, np_=2, extra=stages, timeout=600)
     assert "fire: gamma_NL held 5 iterations" in p.stdout
