@@ -481,19 +481,18 @@ class HoldWatch:
         """'rising' or 'stuck' when the hold should halve (and the watch restarts), else ''."""
         if residual < self.best:
             self.best, self.it_best = residual, it
-        env, why = self.env, ""
+        env = self.env
         if (it - self.it_env) // self.WINDOW >= len(env):
             env.append(0.0)   # env[-2]: the window just completed
-            if (len(env) >= 5 and env[-2] > env[-3] > env[-4] > env[-5]
-                    and env[-2] > 2 * env[-5]):
-                why = "rising"
-            elif env[-2] > 10 * self.best and it - self.it_best >= self.STUCK:
-                why = "stuck"
+            why = ("rising" if len(env) >= 5 and env[-2] > env[-3] > env[-4] > env[-5]
+                   and env[-2] > 2 * env[-5] else
+                   "stuck" if env[-2] > 10 * self.best and it - self.it_best >= self.STUCK
+                   else "")
             if why:
                 self._restart(it)
                 return why
         env[-1] = max(env[-1], residual)
-        return why
+        return ""
 
 
 class Fire:
@@ -583,7 +582,6 @@ class Fire:
                     why = watch.update(it, eq.last_residual)
                     if why:
                         lag //= 2
-                        sysm.nl_frozen = False
                         if self.log_stages:
                             log(f"  fire: gamma_NL held {lag} iterations from iteration {it}"
                                 f" ({why})")
