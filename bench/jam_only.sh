@@ -2,7 +2,8 @@
 # Jam the paper-study bed (bench/paper_study.py's scene, Hertz nu 0.35) of N spheres on 2 ranks
 # and stop at step 0: how long the jamming takes, with which options.
 #   bench/jam_only.sh N TAG [PETSc options]    e.g. bench/jam_only.sh 5000 none -gran_jam_predictor none
-# Log: bench/work/jam_only/TAG.log, its last line the wall seconds.
+# Log: bench/work/jam_only/TAG.log, its last line the wall seconds; the jammed state (step 0)
+# as a bed file for `bench/paper_study.py --start-from`: bench/work/jam_only/TAG_jammed.h5.
 set -euo pipefail
 n=$1 tag=$2; shift 2
 here=$(cd "$(dirname "$0")/.." && pwd)
@@ -20,3 +21,7 @@ while kill -0 $pid 2>/dev/null; do        # step 0 written: the jamming is done
 done
 wait $pid || true
 echo "wall $(echo "$(date +%s.%N) - $t0" | bc) s (command: $0 $n $tag $*)" >> "$wd/$tag.log"
+if grep -q "^step    0" "$wd/$tag.log"; then
+    "$here/.venv/bin/python" "$here/bench/paper_study.py" --write-jammed "$wd/out_$tag" \
+        "$wd/${tag}_jammed.h5" >> "$wd/$tag.log"
+fi

@@ -6,6 +6,8 @@
     .venv/bin/python bench/paper_study.py --n 5000 --budget 5400             # scaled down
     .venv/bin/python bench/paper_study.py --model nonlocal --start-from n40000_hertz_nu0.35
                                                    # from that run's jammed state (step 0)
+    .venv/bin/python bench/paper_study.py --model nonlocal \
+        --start-from bench/results/paper_study/jammed/jammed_40000_nu0.35.h5   # a kept one
 
 The paper's scene: N = 40,000 spheres of R = 0.125 mm, E = 7000 MPa, nu 0.35 or 0.45, a 10 mm
 die (radius 5 mm), ballistic deposition with restructuring, jamming by the punch, then 125
@@ -14,7 +16,9 @@ cleanly at the fold of the nonlocal law, which is "as far as it has solutions").
 the die radius scales as N^(1/3) (same bed aspect ratio and wall fraction).  --start-from TAG
 skips deposition and jamming: the bed is TAG's step 0 (positions and punch gap, written to
 the work folder's jammed_bed.h5; the paper compares both models on one initial bed), and the
-tag gets "_from_TAG".
+tag gets "_from_TAG"; --start-from BED.h5 takes a bed file that --write-jammed RUN_DIR BED.h5
+wrote from a run's step 0 (results/paper_study/jammed/ keeps the states that take long to
+make), and the tag gets "_from_" and the file's stem.
 
 The run goes through the CLI (`mpirun -n NP gran-petsc run`), under a wall-clock --budget
 (seconds; the run is stopped there, its converged steps stay); run the same command again
@@ -65,19 +69,18 @@ def scene_toml(n, nu, model, steps, seed, every, start=None):
             f"[output]\nevery = {every}\n")
 
 
-def jammed_bed(src_tag, dest, n):
-    """Write step 0 (the jammed state) of run src_tag as a bed file: (name, bottom, gap)."""
+def jammed_bed(res, dest, n, what):
+    """Write step 0 (the jammed state) of results file res as a bed file: (name, bottom, gap)."""
     import h5py
     import numpy as np
 
     from gran_petsc.bed import Bed, write_bed
 
-    res = WD / src_tag / "run" / "results.h5"
     if not res.exists():
-        raise SystemExit(f"--start-from {src_tag}: no {res}")
+        raise SystemExit(f"{what}: no {res}")
     with h5py.File(res, "r") as f:
         if "0" not in f["steps"]:
-            raise SystemExit(f"--start-from {src_tag}: {res} has no step 0")
+            raise SystemExit(f"{what}: {res} has no step 0")
         s0 = f["steps/0"]
         x, r = s0["particles/x"][...], f["particles/radius"][...]
         species = f["particles/species"][...]
@@ -85,13 +88,35 @@ def jammed_bed(src_tag, dest, n):
         bottom = float(f["die"].attrs["bottom"])
         gap = float(s0["walls/point"][names.index("top"), 2]) - bottom
         rho = float(s0.attrs["rho"])
-    if len(r) != n:
-        raise SystemExit(f"--start-from {src_tag}: its bed has {len(r)} spheres, not --n {n}")
+    if n is not None and len(r) != n:
+        raise SystemExit(f"{what}: its bed has {len(r)} spheres, not --n {n}")
     dest.parent.mkdir(parents=True, exist_ok=True)
     write_bed(Bed(x=x, r=r, species=np.asarray(species, dtype=int)), dest,
               {"die_bottom": bottom, "die_height": gap, "jammed": 1, "rho": rho,
                "source": str(res)})
     return dest.name, bottom, gap
+
+
+def _start_bed(src, dest, n):
+    """The --start-from bed in dest: src is a run TAG (its step 0) or a bed file that
+    jammed_bed wrote (e.g. a committed jammed state)."""
+    import h5py
+
+    path = Path(src)
+    if path.suffix == ".h5":
+        if not path.is_file():
+            raise SystemExit(f"--start-from {src}: no such file")
+        with h5py.File(path, "r") as f:
+            if "bed" not in f or "die_height" not in f["bed"].attrs:
+                raise SystemExit(f"--start-from {src}: not a jammed bed (bench/paper_study.py "
+                                 "--write-jammed writes one)")
+            if n is not None and len(f["bed/r"]) != n:
+                raise SystemExit(f"--start-from {src}: its bed has {len(f['bed/r'])} spheres, "
+                                 f"not --n {n}")
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, dest)
+        return (dest.name, *_bed_die(dest))
+    return jammed_bed(WD / src / "run" / "results.h5", dest, n, f"--start-from {src}")
 
 
 def _bed_die(bed):
@@ -118,15 +143,24 @@ def main(argv=None):
     ap.add_argument("--start-from", metavar="TAG",
                     help="start from step 0 (the jammed state: positions and punch gap) of "
                          "the run TAG (e.g. n40000_hertz_nu0.35) instead of depositing and "
-                         "jamming a bed; the same load steps follow")
+                         "jamming a bed; the same load steps follow; or a bed file that "
+                         "--write-jammed wrote (the tag then ends _from_ its stem)")
+    ap.add_argument("--write-jammed", nargs=2, metavar=("RUN_DIR", "BED_H5"),
+                    help="do not run: write step 0 of the run in RUN_DIR (e.g. a "
+                         "bench/jam_only.sh output) as a jammed bed file for --start-from")
     ap.add_argument("--fresh", action="store_true", help="discard an earlier run of this tag")
     ap.add_argument("--report-only", action="store_true",
                     help="do not run: only postprocess the run as it stands")
     args = ap.parse_args(argv)
 
     tag = f"n{args.n}_{args.model}_nu{args.nu:g}"
+    if args.write_jammed:   # a jammed state to keep (and commit): the run's step 0
+        src, dest = map(Path, args.write_jammed)
+        jammed_bed(src / "results.h5", dest, None, "--write-jammed")
+        print(f"paper_study: wrote {dest} (step 0 of {src})")
+        return 0
     if args.start_from:
-        tag += f"_from_{args.start_from}"
+        tag += f"_from_{Path(args.start_from).stem if args.start_from.endswith('.h5') else args.start_from}"
     wd, out = WD / tag, OUT / tag
     run_dir = wd / "run"
     if args.report_only:
@@ -140,7 +174,7 @@ def main(argv=None):
     if args.start_from:   # before any folder is made: a wrong TAG leaves nothing behind
         bed = wd / "jammed_bed.h5"
         start = ((bed.name, *_bed_die(bed)) if bed.exists()
-                 else jammed_bed(args.start_from, bed, args.n))
+                 else _start_bed(args.start_from, bed, args.n))
     wd.mkdir(parents=True, exist_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     scene = wd / "scene.toml"
