@@ -486,7 +486,8 @@ def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
     increment: the coupled FIRE from the step's Hertz equilibrium, holding gamma_NL for 10
     iterations, grows an oscillation that FIRE does not damp (the study's step 80 failed at
     every increment cut); the hold halves and the step converges to the equilibrium that
-    gamma_NL solved at every iteration gives.  The punch forces balance (frictionless walls)."""
+    gamma_NL solved at every iteration gives, on 2 ranks and on 1.  The punch forces balance
+    (frictionless walls)."""
     bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
     scene = die_scene(bed, 2.5, -2.7755575615628914e-17, 2.4316308947134724, 0.8598776335656,
                       1, NONLOCAL)
@@ -496,10 +497,14 @@ def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
     ref, p1 = run_scene(tmp_path, scene, np_=2, out="every1", timeout=600,
                         extra=stages + ("-gran_fire_nl_every", "1"))
     assert "fire: gamma_NL held" not in p1.stdout
-    rows, ref_rows = read_summary(out), read_summary(ref)
-    assert len(rows) == len(ref_rows) == 2
-    for a, b in zip(ref_rows, rows):
-        assert float(b["residual"]) < 1e-6
-        assert float(b["p_top"]) == pytest.approx(float(b["p_bottom"]), rel=1e-6)
-        for key in ("p_top", "p_wall", "z_mean"):
-            assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5), key
+    # one rank: the halving is decided on global norms, so it happens there too, same result
+    one, p2 = run_scene(tmp_path, scene, np_=1, out="np1", timeout=600, extra=stages)
+    assert "fire: gamma_NL held 5 iterations" in p2.stdout
+    rows, ref_rows, one_rows = read_summary(out), read_summary(ref), read_summary(one)
+    assert len(rows) == len(ref_rows) == len(one_rows) == 2
+    for a, b, c in zip(ref_rows, rows, one_rows):
+        for r in (b, c):
+            assert float(r["residual"]) < 1e-6
+            assert float(r["p_top"]) == pytest.approx(float(r["p_bottom"]), rel=1e-6)
+            for key in ("p_top", "p_wall", "z_mean"):
+                assert float(r[key]) == pytest.approx(float(a[key]), rel=1e-5), key
