@@ -98,6 +98,7 @@ def test_numbers_agree_with_the_solver(run_dir, processed):
     for r in per:
         k = int(float(r["step"]))
         assert float(r["z_mean"]) == pytest.approx(float(summ[k]["z_mean"]), abs=1e-8)
+        assert float(r["z_mean_geometric"]) == float(r["z_mean"])   # Hertz: gamma_NL = 0
         assert float(r["rho"]) == pytest.approx(float(summ[k]["rho"]), abs=1e-12)
         assert 0.0 < float(r["fabric_e3"]) <= 1 / 3 <= float(r["fabric_e1"]) < 1.0
         assert float(r["nbar_geo"]) > float(r["z_mean"])
@@ -152,6 +153,25 @@ def test_independent_of_contact_order(run_dir, tmp_path):
         assert np.all(np.abs(va[ok] - vb[ok]) <= 0.1 * half[ok]), key
         assert np.mean(np.isclose(va[ok], vb[ok], rtol=1e-4)) >= 0.75, key
     assert a.eq3.values == pytest.approx(b.eq3.values, rel=1e-6)
+
+
+def test_geometric_coordination_leaves_gamma_nl_out(run_dir, tmp_path):
+    """z_mean_geometric counts contacts on the geometric overlap alone: move every contact's
+    overlap into gamma_NL (the effective overlap, and so z_mean, unchanged) and it is 0."""
+    from gran_petsc.postprocess import Options, analyze_run, open_run
+
+    cp = tmp_path / "moved"
+    shutil.copytree(run_dir, cp, ignore=shutil.ignore_patterns("figures"))
+    for f in sorted((cp / "steps").glob("step_[0-9][0-9][0-9][0-9][0-9][0-9].h5")):
+        with h5py.File(f, "r+") as h:
+            c = h["contacts"]
+            c["gamma_nl"][...] = c["gamma_nl"][...] + c["overlap"][...]
+            c["overlap"][...] = 0.0
+    opt = Options(figures=False)
+    a, b = analyze_run(open_run(run_dir), opt), analyze_run(open_run(cp), opt)
+    assert np.array_equal(a.per_step["z_mean"], b.per_step["z_mean"])
+    assert np.all(a.per_step["z_mean_geometric"][1:] > 4) and \
+        np.all(b.per_step["z_mean_geometric"] == 0)
 
 
 def test_comparison_mode_uses_hertz_constants(run_dir, tmp_path):

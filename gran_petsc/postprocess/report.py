@@ -221,6 +221,11 @@ def analyze_run(run: Run, opt: Options, chosen_steps=None) -> RunAnalysis:
         rec["z_mean"] = grid[ie, ig]
         rec["z_var"] = float(zb.var()) if len(zb) else float("nan")
         rec["z_mean_all"] = float(z.mean()) if n else float("nan")
+        # counted on the geometric overlap alone (gamma_NL left out; = z_mean for Hertz):
+        # how much of a nonlocal/Hertz difference in Z is the counting convention
+        geo = S.contact_strain(i, j, con["overlap"], np.zeros(len(i)), R) > eps
+        rec["z_mean_geometric"] = S.mean_coordination(S.particle_coordination(i, j, n, geo),
+                                                      bulk)
         nbm, pm, _ = S.binomial_from_moments(zb)
         rec["nbar_moments"], rec["p_moments"] = nbm, pm
         rec["n_pp"] = int((pp & active).sum())
