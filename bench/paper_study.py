@@ -160,7 +160,8 @@ def main(argv=None):
         print(f"paper_study: wrote {dest} (step 0 of {src})")
         return 0
     if args.start_from:
-        tag += f"_from_{Path(args.start_from).stem if args.start_from.endswith('.h5') else args.start_from}"
+        src = args.start_from
+        tag += f"_from_{Path(src).stem if src.endswith('.h5') else src}"
     wd, out = WD / tag, OUT / tag
     run_dir = wd / "run"
     if args.report_only:
