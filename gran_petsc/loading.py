@@ -133,11 +133,15 @@ class Compaction:
                 saved.destroy()
                 nl = self.system.nonlocal_model
                 if nl is not None and nl.failed:
-                    where = (f" (rho {self.path.rho(trial):.6g})" if self.path.die else "")
-                    last = (f" (rho {self.path.rho(lam):.6g})" if self.path.die else "")
+                    rho = self.path.rho if self.path.die else None
+                    where = f" (rho {rho(trial):.6g})" if rho else ""
+                    last = f" (rho {rho(lam_from):.6g})" if rho else ""
+                    # cut increments that converged inside this step are not a step: say so
+                    part = (f"; its cut increments converged up to rho {rho(lam):.6g}, not "
+                            "written" if rho and lam > lam_from else "")
                     raise SolverFailure(
                         f"load step {step}{where}: {nl.failed}. The run stops at the last "
-                        f"converged step {step - 1}{last}; all converged steps are kept")
+                        f"converged step {step - 1}{last}{part}; all converged steps are kept")
                 raise SolverFailure(
                     f"load step {step} did not converge after {cuts - 1} increment cuts "
                     f"(rho {self.path.rho(trial):.6g}, force residual {res.residual:.3e} > "

@@ -298,6 +298,7 @@ def test_fold_stops_cleanly(tmp_path):
     rows = read_summary(out)
     last = int(rows[-1]["step"])
     assert 5 <= last < steps
+    assert f"The run stops at the last converged step {last};" in p.stderr
     for row in rows[1:]:
         k = int(row["step"])
         d = approach * k / steps / 2
