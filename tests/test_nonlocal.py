@@ -307,6 +307,39 @@ def test_fold_stops_cleanly(tmp_path):
         assert read_step(out, k)["walls/force"][1, 2] == pytest.approx(P, rel=1e-7)
 
 
+def test_die_fold_names_the_last_step_and_its_rho(tmp_path):
+    """A die past the nonlocal fold (64 spheres, nu 0.45, rho ~0.97): the run stops at the
+    last converged step and names that step's own rho, apart from how far the cut
+    increments of the failing step got (those are not written)."""
+    import re
+
+    from conftest import JAM_SCENE
+
+    steps = 10
+    scene = (JAM_SCENE.replace("nu = 0.2", "nu = 0.45")
+             .replace("final_density = 0.8126", "final_density = 1.0")
+             .replace("steps = 5", f"steps = {steps}") + '[model]\ncontact = "nonlocal"\n')
+    out, p = run_scene(tmp_path, scene, extra=["-gran_max_cuts", "3"], check=False)
+    assert p.returncode == 3, p.stdout + p.stderr
+    assert "fold" in p.stderr and "Traceback" not in p.stderr
+    rows = read_summary(out)
+    rho = [float(r["rho"]) for r in rows]
+    last = int(rows[-1]["step"])
+    assert 5 <= last < steps
+    # equal steps of rho from the jammed state to final_density
+    assert np.allclose(np.diff(rho), (1.0 - rho[0]) / steps, rtol=1e-6)
+    assert f"The run stops at the last converged step {last} (rho {rho[-1]:.6g})" in p.stderr
+    failing = re.search(r"load step (\d+) \(rho ([0-9.]+)\)", p.stderr)
+    assert int(failing[1]) == last + 1
+    # the failing rho: that of the last (cut) increment tried, inside the step
+    assert rho[-1] < float(failing[2]) <= rho[-1] + (1.0 - rho[0]) / steps * (1 + 1e-5)
+    part = re.search(r"its cut increments converged up to rho ([0-9.]+), not written", p.stderr)
+    if part:
+        assert rho[-1] < float(part[1]) < float(failing[2])
+    with __import__("h5py").File(out / "results.h5", "r") as f:
+        assert max(int(k) for k in f["steps"]) <= last
+
+
 
 
 @pytest.mark.mpi
