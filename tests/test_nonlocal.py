@@ -313,6 +313,7 @@ def test_die_fold_names_the_last_step_and_its_rho(tmp_path):
     increments of the failing step got (those are not written)."""
     import re
 
+    import h5py
     from conftest import JAM_SCENE
 
     steps = 10
@@ -336,7 +337,7 @@ def test_die_fold_names_the_last_step_and_its_rho(tmp_path):
     part = re.search(r"its cut increments converged up to rho ([0-9.]+), not written", p.stderr)
     if part:
         assert rho[-1] < float(part[1]) < float(failing[2])
-    with __import__("h5py").File(out / "results.h5", "r") as f:
+    with h5py.File(out / "results.h5", "r") as f:
         assert max(int(k) for k in f["steps"]) <= last
 
 
