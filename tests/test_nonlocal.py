@@ -341,8 +341,6 @@ def test_die_fold_names_the_last_step_and_its_rho(tmp_path):
         assert max(int(k) for k in f["steps"]) <= last
 
 
-
-
 @pytest.mark.mpi
 def test_nonlocal_same_on_one_and_two_ranks(tmp_path):
     scene = bed500_scene(0.6205, 1, """[model]
