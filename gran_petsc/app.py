@@ -221,6 +221,8 @@ def run(scene_arg, out, resume=False, overwrite=False):
         comp = Compaction(system, solver, path, writer, scene)
         if ckpt is not None:
             system.set_walls(path.walls(first - 1))
+            if "fire_nl_hold" in ckpt[0]:
+                comp.cascade.nl_hold = ckpt[0]["fire_nl_hold"]
         return comp.run(first_step=max(first, 0))
 
 

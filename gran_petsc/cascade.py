@@ -160,6 +160,19 @@ class Cascade:
             again.reason = reason
         return again
 
+    @property
+    def nl_hold(self):
+        """The coupled FIRE's gamma_NL hold, carried from solve to solve: run state, which
+        the checkpoint keeps so that --resume goes on as the run would have."""
+        fire = (self.fallback or self.solver).fire
+        return fire.lag_start if fire is not None else None
+
+    @nl_hold.setter
+    def nl_hold(self, hold):
+        fire = (self.fallback or self.solver).fire
+        if fire is not None:
+            fire.lag_start = int(hold)
+
     def _check(self, fb):
         """The method from FIRE's state; unconverged, the lower residual of the two stays
         (a jammed state pushed further starts from it: at 40,000 spheres LM can end far

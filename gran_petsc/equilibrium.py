@@ -175,6 +175,15 @@ class Equilibrium:
             s.setFromOptions()
         self.solver = s
 
+    @property
+    def fire(self):
+        """This solver's FIRE (made on first use), or None when the method is not FIRE."""
+        if self.kind != "fire":
+            return None
+        if self.solver is None:
+            self._create()
+        return self.solver
+
     def set_operators(self):
         """Attach the current stiffness matrix (after a neighbor-list rebuild)."""
         if self.solver is None:

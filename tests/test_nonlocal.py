@@ -2,11 +2,13 @@
 lateral contacts loaded through gamma_NL, the fold, and rank-count invariance."""
 
 import math
+import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import bed500_scene, die_scene, read_step, read_summary, run_scene
+from conftest import (BED500, ENV, GRAN, bed500_scene, die_scene, gran, read_step, read_summary,
+                      run_scene)
 from mpi4py import MPI
 from scipy.optimize import brentq, fsolve
 
@@ -541,3 +543,33 @@ def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
             assert float(r["p_top"]) == pytest.approx(float(r["p_bottom"]), rel=1e-6)
             for key in ("p_top", "p_wall", "z_mean"):
                 assert float(r[key]) == pytest.approx(float(a[key]), rel=1e-5), key
+
+
+def test_resume_goes_on_with_the_halved_hold(tmp_path):
+    """The halved gamma_NL hold carries over to the run's later steps, so it is run state:
+    the checkpoint keeps it.  The compacted 5,000-sphere bed of the test above, two steps:
+    the hold halves in step 1; a run stopped after step 1 and resumed does step 2 as the
+    uninterrupted run does (held 5, 1,214 iterations; resumed at the option's 10 it halved
+    again after 3,500 iterations and took 4,020)."""
+    bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
+    rho1 = 0.8598776335656
+    scene = die_scene(bed, 2.5, -2.7755575615628914e-17, 2.4316308947134724,
+                      1 / (2 / rho1 - 1 / 0.8567638032), 2, NONLOCAL)
+    stages = ("-gran_log_stages", "-gran_max_cuts", "0")
+    ref, p = run_scene(tmp_path, scene, np_=2, out="ref", extra=stages, timeout=600)
+    assert p.stdout.count("fire: gamma_NL held 5 iterations") == 1
+    out = tmp_path / "part"
+    p = subprocess.run(["mpirun", "-n", "2", GRAN, "run", tmp_path / "scene.toml", "--out", out,
+                        *stages], capture_output=True, text=True, timeout=600,
+                       env=dict(ENV, GRAN_PETSC_FAULT="0,2"))
+    assert p.returncode != 0 and "injected fault" in p.stderr
+    assert "fire: gamma_NL held 5 iterations" in p.stdout
+    p = gran("run", tmp_path / "scene.toml", "--out", out, "--resume", *stages, np_=2,
+             timeout=600)
+    assert "resuming" in p.stdout and "gamma_NL held" not in p.stdout
+    a, b = read_summary(ref), read_summary(out)
+    assert len(a) == len(b) == 3
+    assert abs(int(a[2]["newton_its"]) - int(b[2]["newton_its"])) <= 10
+    for key in ("p_top", "p_bottom", "p_wall", "z_mean"):
+        assert float(b[2][key]) == pytest.approx(float(a[2][key]), rel=1e-8), key
+    assert float(b[2]["residual"]) < 1e-6
