@@ -40,6 +40,7 @@ class Cascade:
             self.fallback.ftol = max(solver.ftol, gopt.get_real("gran_fallback_ftol"))
             self.fallback.max_it = gopt.get_int("gran_fallback_max_it")
         self.log_stages = gopt.get_bool("gran_log_stages")
+        self._hertz_start = False   # solving hertz-first's Hertz equilibrium
         self.stages = []   # (method, ftol, iterations, seconds, converged) of the last solve
 
     def solve_with(self, solver, solve=None):
@@ -97,10 +98,11 @@ class Cascade:
             # steps 1-3: 2,461-8,279 coupled FIRE iterations; bench/README.md)
             nl = self.system.nonlocal_model
             nl.active = False
+            self._hertz_start = True
             try:
                 pre = self._solve()
             finally:
-                nl.active = True
+                nl.active, self._hertz_start = True, False
             mode = "coupled"
         self.system.nl_frozen = mode == "frozen"
         # -gran_polish_max_it > 0 (Hertz, nonlocal coupled): FIRE to -gran_fallback_ftol, the
@@ -151,7 +153,14 @@ class Cascade:
             its += again.iterations
             fb2 = self._fire(to_ftol=True)
             its += fb2.iterations
-            again = self._check(fb2)
+            if self._hertz_start and not fb2.converged:
+                # only a start for the coupled FIRE: LM from an unconverged FIRE did not help
+                # it (40,000 spheres, step 2: 1,000 LM iterations, 180 s, then the coupled
+                # FIRE converged from there in 23,954 iterations)
+                again = SolveResult(False, "not checked (the coupled FIRE goes on from it)",
+                                    0, 0, fb2.residual)
+            else:
+                again = self._check(fb2)
             lin += again.linear_iterations
             reason = f"{reason}; fire to ftol {fb2.reason}; {again.reason}"
         again.iterations += its

@@ -488,6 +488,26 @@ def test_unconverged_coupled_fire_is_not_handed_to_newton_krylov(tmp_path):
     assert stages[-1].endswith("(not converged)") and "jfnk" not in stages[-1]
 
 
+def test_hertz_start_is_not_checked_when_its_fire_stops_short(tmp_path):
+    """hertz-first: the Hertz equilibrium is only the coupled FIRE's start, so where FIRE
+    stops short of it (here: a budget of 10 + 30 iterations on a bed pressed below its
+    jammed height) LM does not try to finish it (40,000 spheres: 1,000 LM iterations, 180 s,
+    did not help the coupled FIRE that followed); the coupled FIRE goes on from FIRE's state."""
+    scene = die_scene(BED500, 1.0, 0.0, 2.09, 0.63, 1, NONLOCAL)
+    _, p = run_scene(tmp_path, scene, check=False, timeout=300,
+                     extra=("-gran_fallback_max_it", "10", "-gran_max_cuts", "0",
+                            "-gran_log_stages"))
+    assert p.returncode == 3
+    stages = [ln for ln in p.stdout.splitlines() if ln.startswith("  stages: ")]
+    assert len(stages) == 1
+    parts = stages[0][len("  stages: "):].split("; ")
+    # the Hertz FIRE to 1e-3 and to 1e-6, no LM, then the coupled FIRE
+    assert [pt.split(" its ")[0] for pt in parts] == ["fire to 0.001: 10", "fire to 1e-06: 30",
+                                                      "fire to 1e-06: 30"]
+    assert all(pt.endswith("(not converged)") for pt in parts)
+    assert "not checked (the coupled FIRE goes on from it)" in p.stderr
+
+
 def _watch(residuals, every=10):
     """(iteration, reason) of each halving HoldWatch calls for along a residual history
     sampled at every re-solve (every `every` iterations)."""
