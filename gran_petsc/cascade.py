@@ -6,8 +6,8 @@ FIRE when it fails.  Hertz: FIRE follows the rearrangement to -gran_fallback_fto
 method polishes with at most -gran_polish_max_it iterations (default 0: FIRE from rest goes on
 to -gran_ftol, the method checks).  Nonlocal: FIRE on the coupled forces to -gran_ftol
 (-gran_fallback_nonlocal coupled; with -gran_polish_max_it > 0 to -gran_fallback_ftol and
-the method polishes), or first the Hertz equilibrium, solved as above, and the coupled FIRE
-from it (hertz-first), and the method checks (not when FIRE stopped short: the step fails).
+the method polishes), or first the Hertz equilibrium, solved as above (not LM's check where
+FIRE stopped short of it), and the coupled FIRE from it (hertz-first), and the method checks (not when FIRE stopped short: the step fails).
 If a polish fails, FIRE converges to -gran_ftol (3x -gran_fallback_max_it) and the method
 checks.
 """
