@@ -7,9 +7,9 @@ method polishes with at most -gran_polish_max_it iterations (default 0: FIRE fro
 to -gran_ftol, the method checks).  Nonlocal: FIRE on the coupled forces to -gran_ftol
 (-gran_fallback_nonlocal coupled; with -gran_polish_max_it > 0 to -gran_fallback_ftol and
 the method polishes), or first the Hertz equilibrium, solved as above (not LM's check where
-FIRE stopped short of it), and the coupled FIRE from it (hertz-first), and the method checks (not when FIRE stopped short: the step fails).
-If a polish fails, FIRE converges to -gran_ftol (3x -gran_fallback_max_it) and the method
-checks.
+FIRE stopped short of it), and the coupled FIRE from it (hertz-first), and the method checks
+(not when FIRE stopped short: the step fails).  If a polish fails, FIRE converges to
+-gran_ftol (3x -gran_fallback_max_it) and the method checks.
 """
 
 from __future__ import annotations
