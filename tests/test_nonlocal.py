@@ -336,9 +336,9 @@ def test_die_fold_names_the_last_step_and_its_rho(tmp_path):
     assert int(failing[1]) == last + 1
     # the failing rho: that of the last (cut) increment tried, inside the step
     assert rho[-1] < float(failing[2]) <= rho[-1] + (1.0 - rho[0]) / steps * (1 + 1e-5)
+    # on this scene a cut increment converged inside the failing step (rho 0.968261)
     part = re.search(r"its cut increments converged up to rho ([0-9.]+), not written", p.stderr)
-    if part:
-        assert rho[-1] < float(part[1]) < float(failing[2])
+    assert part and rho[-1] < float(part[1]) < float(failing[2])
     with h5py.File(out / "results.h5", "r") as f:
         assert max(int(k) for k in f["steps"]) <= last
 
