@@ -40,7 +40,6 @@ class Cascade:
             self.fallback.ftol = max(solver.ftol, gopt.get_real("gran_fallback_ftol"))
             self.fallback.max_it = gopt.get_int("gran_fallback_max_it")
         self.log_stages = gopt.get_bool("gran_log_stages")
-        self._hertz_start = False   # solving hertz-first's Hertz equilibrium
         self.stages = []   # (method, ftol, iterations, seconds, converged) of the last solve
 
     def solve_with(self, solver, solve=None):
@@ -71,7 +70,8 @@ class Cascade:
                 for m, f, n, s, ok in self.stages))
         return res
 
-    def _solve(self) -> SolveResult:
+    def _solve(self, start_only=False) -> SolveResult:
+        """start_only: hertz-first's Hertz equilibrium, only the coupled FIRE's start."""
         nl = self.system.nonlocal_model
         hertz = nl is None or not nl.active
         if self.fire_first and self.fallback is not None:
@@ -98,11 +98,10 @@ class Cascade:
             # steps 1-3: 2,461-8,279 coupled FIRE iterations; bench/README.md)
             nl = self.system.nonlocal_model
             nl.active = False
-            self._hertz_start = True
             try:
-                pre = self._solve()
+                pre = self._solve(start_only=True)
             finally:
-                nl.active, self._hertz_start = True, False
+                nl.active = True
             mode = "coupled"
         self.system.nl_frozen = mode == "frozen"
         # -gran_polish_max_it > 0 (Hertz, nonlocal coupled): FIRE to -gran_fallback_ftol, the
@@ -153,7 +152,7 @@ class Cascade:
             its += again.iterations
             fb2 = self._fire(to_ftol=True)
             its += fb2.iterations
-            if self._hertz_start and not fb2.converged:
+            if start_only and not fb2.converged:
                 # only a start for the coupled FIRE: LM from an unconverged FIRE did not help
                 # it (40,000 spheres, step 2: 1,000 LM iterations, 180 s, then the coupled
                 # FIRE converged from there in 23,954 iterations)
