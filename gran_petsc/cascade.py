@@ -172,14 +172,18 @@ class Cascade:
     def nl_hold(self):
         """The coupled FIRE's gamma_NL hold, carried from solve to solve: run state, which
         the checkpoint keeps so that --resume goes on as the run would have."""
-        fire = (self.fallback or self.solver).fire
+        fire = self._fire_solver
         return fire.lag_start if fire is not None else None
 
     @nl_hold.setter
     def nl_hold(self, hold):
-        fire = (self.fallback or self.solver).fire
-        if fire is not None:
-            fire.lag_start = int(hold)
+        if self._fire_solver is not None:
+            self._fire_solver.lag_start = int(hold)
+
+    @property
+    def _fire_solver(self):
+        """The FIRE this cascade runs (the fallback's, or the method's), or None."""
+        return (self.fallback or self.solver).fire
 
     def _check(self, fb):
         """The method from FIRE's state; unconverged, the lower residual of the two stays

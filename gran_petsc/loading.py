@@ -217,8 +217,9 @@ class Compaction:
         gnl = (nl.gamma_nl, nl.gamma_nl_w) if nl is not None else (None, None)
         state = {"die_height": self.path.die.height0 if self.path.die else float("nan"),
                  "nonlocal_active": int(bool(nl is not None and nl.active))}
-        if self.cascade.nl_hold is not None:
-            state["fire_nl_hold"] = self.cascade.nl_hold
+        hold = self.cascade.nl_hold
+        if hold is not None:
+            state["fire_nl_hold"] = hold
         self.writer.write_step(step, {"rho": row["rho"], "lam": lam}, ev, wf, points, row,
                                *gnl, keep=keep, state=state)
         STAGE_OUTPUT.pop()
