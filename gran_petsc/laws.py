@@ -39,9 +39,9 @@ def nonlocal_coefficients(E, nu, R):
     return -2.0 * (1.0 - nu) * k0, -2.0 * (1.0 - 2.0 * nu) * k0, (7.0 - 8.0 * nu) * k0
 
 
-def nonlocal_compliance_at(s, b0, b1, b2):
-    """c(theta) from the terms of nonlocal_coefficients."""
-    c = b0 / s
+def nonlocal_compliance_at(s, b0, b1, b2, out=None):
+    """c(theta) from the terms of nonlocal_coefficients (into out if given)."""
+    c = np.divide(b0, s, out=out)
     c += b1
     c += b2 * s
     return c

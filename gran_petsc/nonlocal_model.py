@@ -161,8 +161,13 @@ class NonlocalModel:
 
     # the map G ------------------------------------------------------------------------------
     def _structure(self, system, near, near_w):
-        """Which half-edges meet at each owned particle (the triplets), in row order of the
-        sweep matrix: it changes only with the list and the reach masks, not with x."""
+        """Which half-edges meet at each owned particle (the triplets): it changes only with
+        the list and the reach masks, not with x.
+
+        The half-edges are ordered by the degree of their particle, then by particle, so the
+        particles of one degree d hold a stack of d x d blocks (cosines by one batched
+        product: the matrix at 40,000 spheres in 38 ms, 64 gathering each triplet's normals);
+        perm takes the off-diagonal block entries to the sweep matrix's CSR order."""
         c = system.contacts
         no = system.n_owned
         oa, ob = np.flatnonzero(c.owned_a), np.flatnonzero(c.owned_b)
@@ -172,30 +177,38 @@ class NonlocalModel:
         con = np.concatenate([oa, ob, self.m + wsel])          # local contact index
         # u (from particle toward contact) = sign * normal of that contact
         sign = np.concatenate([-np.ones(len(oa)), np.ones(len(ob)), -np.ones(len(wsel))])
-        order = np.argsort(p, kind="stable")
-        p, con, sign = p[order], con[order], sign[order]
         deg = np.bincount(p, minlength=no)
-        start = np.cumsum(deg) - deg
-        cnt = deg[p]
-        rep = np.repeat(np.arange(len(p)), cnt)
-        offs = np.arange(len(rep)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        partner = start[p][rep] + offs
-        keep = partner != rep
-        recv, src = rep[keep], partner[keep]
+        order = np.lexsort((p, deg[p]))                        # by degree, then particle
+        p, con, sign = p[order], con[order], sign[order]
+        dp = deg[p]
+        # one pass per degree present (a few dozen at most), vectorized within each
+        groups, recv, src, pos, f0 = [], [], [], [], 0
+        for d in np.unique(dp[dp >= 2]):
+            d = int(d)
+            h0 = int(np.searchsorted(dp, d))
+            nq = int(np.searchsorted(dp, d, side="right") - h0) // d
+            q, i, j = np.indices((nq, d, d)).reshape(3, -1)
+            off = i != j       # a contact is not its own source
+            recv.append(h0 + d * q[off] + i[off])
+            src.append(h0 + d * q[off] + j[off])
+            pos.append(f0 + np.flatnonzero(off))
+            pq = p[h0:h0 + nq * d:d]
+            b = nonlocal_coefficients(c.E[pq], c.nu[pq], c.r[pq])
+            groups.append((d, nq, h0, f0, tuple(self.scale * bi[:, None, None] for bi in b)))
+            f0 += nq * d * d
+        cat = lambda a: np.concatenate(a) if a else np.zeros(0, np.int64)  # noqa: E731
+        recv, src, pos = cat(recv), cat(src), cat(pos)
         # sweep matrix: row = receiving contact, column = source contact; no duplicates (a
         # source at both ends of a contact is the contact itself, excluded), CSR order
         rows = con[recv]
         t = np.argsort(rows, kind="stable")
-        recv, src, rows = recv[t], src[t], rows[t]
         nc = self.m + self.k
-        pp = p[recv]
-        b = nonlocal_coefficients(c.E[pp], c.nu[pp], c.r[pp])
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=nc))])
         self._st = {
-            "near": near, "near_w": near_w,
-            "con": con, "sign": sign, "recv": recv, "src": src,
-            "indptr": np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=nc))]),
-            "indices": con[src], "shape": (nc, nc),
-            "b": tuple(self.scale * bi for bi in b),    # compliance terms, per triplet
+            "near": near, "near_w": near_w, "con": con, "sign": sign,
+            "groups": groups, "n_full": f0, "perm": pos[t],
+            # built once; each position only replaces its values
+            "M": sparse.csr_matrix((np.zeros(len(t)), con[src[t]], indptr), shape=(nc, nc)),
         }
 
     def _matrix(self, system, geom):
@@ -211,20 +224,26 @@ class NonlocalModel:
                 or np.any(near_w & ~st["near_w"])):
             self._structure(system, near, near_w)
             st = self._st
-        recv, src, con, sign = st["recv"], st["src"], st["con"], st["sign"]
-        # per component: 1-D gathers are ~3x faster than gathering rows of an [T, 3] array
-        cos = np.zeros(len(recv))
+        con, sign = st["con"], st["sign"]
+        u = np.empty((len(con), 3))
         for d in range(3):
             ud = np.concatenate([n[:, d], nw[:, d]]).take(con)
             ud *= sign
-            cos += ud.take(recv) * ud.take(src)
-        # s = sin(theta/2) = sqrt((1 - cos)/2), kept off 0 (the compliance has 1/s)
-        np.subtract(1.0, cos, out=cos)
-        cos *= 0.5
-        np.clip(cos, 1e-12, 1.0, out=cos)
-        sn = np.sqrt(cos, out=cos)
-        comp = nonlocal_compliance_at(sn, *st["b"])
-        return sparse.csr_matrix((comp, st["indices"], st["indptr"]), shape=st["shape"])
+            u[:, d] = ud
+        full = np.empty(st["n_full"])
+        for d, nq, h0, f0, (b0, b1, b2) in st["groups"]:
+            U = u[h0:h0 + nq * d].reshape(nq, d, 3)
+            blk = full[f0:f0 + nq * d * d].reshape(nq, d, d)
+            np.matmul(U, U.transpose(0, 2, 1), out=blk)        # cos theta
+            # s = sin(theta/2) = sqrt((1 - cos)/2), kept off 0 (the compliance has 1/s;
+            # the diagonal, cos = 1, is dropped by perm)
+            np.subtract(1.0, blk, out=blk)
+            blk *= 0.5
+            np.maximum(blk, 1e-12, out=blk)
+            nonlocal_compliance_at(np.sqrt(blk), b0, b1, b2, out=blk)
+        M = st["M"]
+        M.data = full.take(st["perm"])
+        return M
 
     def _spread(self, g_own):
         """gamma_NL of every local contact from the owned entries (ghost copies via SF)."""
