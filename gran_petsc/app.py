@@ -221,7 +221,10 @@ def run(scene_arg, out, resume=False, overwrite=False):
         comp = Compaction(system, solver, path, writer, scene)
         if ckpt is not None:
             system.set_walls(path.walls(first - 1))
-            if "fire_nl_hold" in ckpt[0]:
+            # a hold halved with gamma_NL frozen in between says nothing of one swept
+            # (checkpoints before -gran_fire_nl_held froze it)
+            if ("fire_nl_hold" in ckpt[0] and comp.cascade.nl_sweep is not None
+                    and int(ckpt[0].get("fire_nl_sweep", 0)) == int(comp.cascade.nl_sweep)):
                 comp.cascade.nl_hold = ckpt[0]["fire_nl_hold"]
         return comp.run(first_step=max(first, 0))
 

@@ -181,6 +181,12 @@ class Cascade:
             self._fire_solver.lag_start = int(hold)
 
     @property
+    def nl_sweep(self):
+        """Whether that FIRE sweeps gamma_NL between its solves (-gran_fire_nl_held), or None."""
+        fire = self._fire_solver
+        return fire.nl_held == "sweep" if fire is not None else None
+
+    @property
     def _fire_solver(self):
         """The FIRE this cascade runs (the fallback's, or the method's), or None."""
         return (self.fallback or self.solver).fire

@@ -516,7 +516,8 @@ class Fire:
     moves more than 0.02 mean radii per iteration.  Every -gran_fire_restart iterations FIRE
     starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is re-solved every
     -gran_fire_nl_every iterations and held in between (the hold halves when the coupled
-    residual grows: HoldWatch); convergence is accepted only with gamma_NL solved at the
+    residual grows: HoldWatch), or swept once per iteration in between
+    (-gran_fire_nl_held sweep); convergence is accepted only with gamma_NL solved at the
     final x.
     """
 
@@ -528,6 +529,7 @@ class Fire:
         self.mass = gopt.get_str("gran_fire_mass")
         self.restart = gopt.get_int("gran_fire_restart")
         self.nl_every = self.lag_start = gopt.get_int("gran_fire_nl_every")
+        self.nl_held = "sweep" if gopt.get_str("gran_fire_nl_held") == "sweep" else True
         self.log_stages = gopt.get_bool("gran_log_stages")
 
     def getSolution(self):
@@ -580,7 +582,7 @@ class Fire:
             it = 0
             while True:
                 if held:
-                    sysm.nl_frozen = it % lag != 0
+                    sysm.nl_frozen = self.nl_held if it % lag else False
                 r = eq._reason(it)
                 if r == 1 and sysm.nl_frozen:
                     sysm.nl_frozen = False   # the balance counts with gamma_NL solved at x

@@ -319,6 +319,34 @@ class NonlocalModel:
         finally:
             EV_SWEEP.end()
 
+    def sweep(self, system, x, geom):
+        """One Picard sweep from the last gamma_NL at the overlaps of x, with the sweep
+        matrix of the last solve (angles move far less between solves than forces do): the
+        coupled FIRE's held iterations, where a frozen gamma_NL is a delayed feedback.  A
+        sweep that leaves the physical range falls back to a full solve."""
+        if not self.active:
+            return np.zeros(self.m), np.zeros(self.k)
+        if self._st is None:              # a list rebuild since the last solve
+            return self.solve(system, x, geom)
+        EV_SWEEP.begin()
+        try:
+            c = system.contacts
+            self._contacts = c
+            self._gamma_all = np.concatenate([geom[2], geom[4]])
+            self._nH_all = np.concatenate([c.nH, c.nHw])
+            g0 = np.concatenate([self.gamma_nl, self.gamma_nl_w])[self.own_local]
+            new, _ = self._G(g0)
+            bad = not np.all(np.isfinite(new)) or np.abs(new).max(initial=0.0) > system.r_mean
+            if not system.part.max(float(bad)):
+                g_all = self._spread(new)
+                self.gamma_nl, self.gamma_nl_w = g_all[:self.m], g_all[self.m:]
+                self.sweeps_total += 1
+                self.version += 1
+                return self.gamma_nl, self.gamma_nl_w
+        finally:
+            EV_SWEEP.end()
+        return self.solve(system, x, geom)
+
     def estimate(self, system, ev):
         """auto: relative change of the total contact force one sweep of gamma_NL from 0
         would make, sum |P(delta + gNL) - P(delta)| / sum P."""

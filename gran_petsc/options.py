@@ -65,6 +65,9 @@ GRAN_OPTIONS = {
                            "envelope per 500 iterations rose three times in a row, 2x in "
                            "all) or stays 10x above its best for 5,000 iterations; the force "
                            "balance is always checked with gamma_NL solved at x"),
+    "gran_fire_nl_held": ("frozen", "nonlocal, coupled FIRE: gamma_NL between its solves: "
+                          "frozen (as last solved) or sweep (one sweep per iteration from the "
+                          "last gamma_NL, at the current overlaps and the last solve's angles)"),
     "gran_lbfgs_m": ("10", "lbfgs: curvature pairs kept"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
     "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),
@@ -111,6 +114,7 @@ CHECKS = {
     "gran_fallback_nonlocal": ("hertz-first", "coupled", "frozen", "outer"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
     "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),
+    "gran_fire_nl_held": ("frozen", "sweep"),
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),
     "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),
     "gran_mat_type": ("auto", "aij", "baij"), "gran_monitor": "bool",

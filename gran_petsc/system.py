@@ -126,9 +126,11 @@ class ParticleSystem:
     def evaluate(self, X=None, frozen=None) -> Evaluation:
         """Contact state at X.  With the nonlocal model, gamma_NL is solved at X (warm
         start), or with frozen=True kept at its last solved value (the paper's Algorithm 1
-        freezes it during an x-step)."""
+        freezes it during an x-step), or with frozen="sweep" swept once from it (the coupled
+        FIRE's held iterations, -gran_fire_nl_held sweep)."""
         X = self.X if X is None else X
         frozen = self.nl_frozen if frozen is None else frozen
+        frozen = "sweep" if frozen == "sweep" else bool(frozen)
         x = self.halo.gather(X)
         nl = self.nonlocal_model
         tag = (frozen, nl.version) if nl is not None and nl.active else None
@@ -147,14 +149,15 @@ class ParticleSystem:
             from gran_petsc.nonlocal_model import NonlocalFold
 
             try:
-                gnl, gnl_w = ((nl.gamma_nl, nl.gamma_nl_w) if frozen
+                gnl, gnl_w = ((nl.gamma_nl, nl.gamma_nl_w) if frozen is True
+                              else nl.sweep(self, x, geom) if frozen == "sweep"
                               else nl.solve(self, x, geom))
             except NonlocalFold:
                 fold = True
                 gnl, gnl_w = nl.gamma_nl, nl.gamma_nl_w
             state = c.forces(*geom, gnl, gnl_w)
-            if not frozen and not fold:
-                tag = (False, nl.version)
+            if frozen is not True and not fold:
+                tag = (frozen, nl.version)   # what a second call at this x looks up
         else:
             state = c.forces(*geom)
         grad = c.gradient(state)

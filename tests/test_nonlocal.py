@@ -2,6 +2,7 @@
 lateral contacts loaded through gamma_NL, the fold, and rank-count invariance."""
 
 import math
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -565,6 +566,36 @@ def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
                 assert float(r[key]) == pytest.approx(float(a[key]), rel=1e-5), key
 
 
+def test_swept_hold_needs_no_halving_in_a_compacted_bed(tmp_path):
+    """The compacted bed above with gamma_NL swept once per held iteration instead of frozen
+    (-gran_fire_nl_held sweep): the held feedback no longer lags, so the hold of 10 stays
+    and the step converges to the equilibrium that gamma_NL solved at every iteration
+    gives."""
+    bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
+    scene = die_scene(bed, 2.5, -2.7755575615628914e-17, 2.4316308947134724, 0.8598776335656,
+                      1, NONLOCAL)
+    stages = ("-gran_log_stages", "-gran_max_cuts", "0")
+    out, p = run_scene(tmp_path, scene, np_=2, timeout=600,
+                       extra=stages + ("-gran_fire_nl_held", "sweep"))
+    assert "fire: gamma_NL held" not in p.stdout
+    ref, _ = run_scene(tmp_path, scene, np_=2, out="every1", timeout=600,
+                       extra=stages + ("-gran_fire_nl_every", "1"))
+    rows, ref_rows = read_summary(out), read_summary(ref)
+    assert len(rows) == len(ref_rows) == 2
+    for a, b in zip(ref_rows, rows):
+        assert float(b["residual"]) < 1e-6
+        assert float(b["p_top"]) == pytest.approx(float(b["p_bottom"]), rel=1e-6)
+        for key in ("p_top", "p_wall", "z_mean"):
+            assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5), key
+
+
+def _checkpoint_attrs(out):
+    import h5py
+
+    with h5py.File(Path(out) / "checkpoint.h5", "r") as f:
+        return dict(f.attrs)
+
+
 def test_resume_goes_on_with_the_halved_hold(tmp_path):
     """The halved gamma_NL hold carries over to the run's later steps, so it is run state:
     the checkpoint keeps it.  The compacted 5,000-sphere bed of the test above, two steps:
@@ -584,6 +615,8 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
                        env=dict(ENV, GRAN_PETSC_FAULT="0,2"))
     assert p.returncode != 0 and "injected fault" in p.stderr
     assert "fire: gamma_NL held 5 iterations" in p.stdout
+    swept = tmp_path / "swept"
+    shutil.copytree(out, swept)
     p = gran("run", tmp_path / "scene.toml", "--out", out, "--resume", *stages, np_=2,
              timeout=600)
     assert "resuming" in p.stdout and "gamma_NL held" not in p.stdout
@@ -593,3 +626,15 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
     for key in ("p_top", "p_bottom", "p_wall", "z_mean"):
         assert float(b[2][key]) == pytest.approx(float(a[2][key]), rel=1e-8), key
     assert float(b[2]["residual"]) < 1e-6
+    assert _checkpoint_attrs(out)["fire_nl_hold"] == 5
+    # resumed sweeping gamma_NL between solves: a hold halved while it was frozen is not
+    # carried over; the step ends at the same equilibrium
+    p = gran("run", tmp_path / "scene.toml", "--out", swept, "--resume", *stages,
+             "-gran_fire_nl_held", "sweep", np_=2, timeout=600)
+    assert "gamma_NL held" not in p.stdout
+    attrs = _checkpoint_attrs(swept)
+    assert attrs["fire_nl_hold"] == 10 and attrs["fire_nl_sweep"] == 1
+    c = read_summary(swept)
+    assert float(c[2]["residual"]) < 1e-6
+    for key in ("p_top", "p_wall", "z_mean"):
+        assert float(c[2][key]) == pytest.approx(float(a[2][key]), rel=1e-5), key
