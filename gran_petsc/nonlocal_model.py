@@ -70,6 +70,7 @@ class NonlocalModel:
         self._st = None          # triplet structure of the current neighbor list
         self._snes = None
         self._sf = None
+        self._g = self._f = None
 
     # layout (after each neighbor-list rebuild) -------------------------------------------
     def rebuild(self, system):
@@ -141,8 +142,9 @@ class NonlocalModel:
         self.version += 1
 
     def _make_snes(self, system):
-        if self._snes is not None:
-            self._snes.destroy()
+        for o in (self._snes, self._g, self._f):
+            if o is not None:
+                o.destroy()
         gopt = _options()
         prefix = "gran_nl_"
         snes_type = {"picard": "nrichardson", "anderson": "anderson", "ngmres": "ngmres"}
@@ -365,7 +367,7 @@ class NonlocalModel:
         return tot[0] / tot[1] if tot[1] > 0 else 0.0
 
     def destroy(self):
-        for o in (self._snes, self._sf):
+        for o in (self._snes, self._sf, self._g, self._f):
             if o is not None:
                 o.destroy()
 

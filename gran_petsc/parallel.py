@@ -75,6 +75,15 @@ class Partition:
         return PETSc.Vec().createMPI((3 * self.n_owned, 3 * self.n_total), bsize=3,
                                      comm=self.comm)
 
+    def release(self) -> None:
+        """Destroy the PETSc objects Python has dropped since the last call (collective).
+
+        petsc4py 3.18 defers destroying an object on a parallel communicator to this call,
+        so that ranks collecting garbage in different orders cannot deadlock; without it
+        every neighbor-list rebuild left its Vecs behind (5,000 spheres, np 1: 340 kB per
+        rebuild; the 40,000-sphere study at np 2 grew to 8-9 GB on rank 0 in hours)."""
+        PETSc.garbage_cleanup(self.comm)
+
     # reductions ---------------------------------------------------------------------------
     def sum(self, v):
         return self.comm.allreduce(v, op=MPI.SUM)

@@ -109,6 +109,7 @@ class ParticleSystem:
         self._cache = []
         if self.nonlocal_model is not None:
             self.nonlocal_model.rebuild(self)
+        self.part.release()      # what the last list's objects left behind
         EV_DETECT.end()
 
     @property

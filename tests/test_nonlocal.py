@@ -196,6 +196,21 @@ def test_vectorized_sweep_matches_dense_algorithm2():
         assert ours[con] == pytest.approx(g, abs=1e-10), con
 
 
+def test_rebuilds_leave_no_petsc_objects_behind(capfd):
+    """petsc4py 3.18 only queues a dropped parallel object for destruction: each rebuild's
+    gamma_NL Vecs piled up (the 40,000-sphere study's ranks grew by ~0.5-1.7 MB/s).  After
+    rebuilds and solves the queue is empty."""
+    from petsc4py import PETSc
+
+    s, *_ = _eight_spheres()
+    for _ in range(5):
+        s.evaluate()
+        s.rebuild()
+    capfd.readouterr()
+    PETSc.garbage_view(MPI.COMM_WORLD)
+    assert "Total entries: 0" in capfd.readouterr().out
+
+
 def test_sweep_structure_kept_when_a_contact_leaves_the_reach():
     """The triplet structure is rebuilt with the Verlet list only: a contact that moves out
     of the reach (gap > skin) stays in it.  Its force is zero, so every other gamma_NL is
