@@ -530,6 +530,7 @@ class Fire:
         self.restart = gopt.get_int("gran_fire_restart")
         self.nl_every = self.lag_start = gopt.get_int("gran_fire_nl_every")
         self.nl_held = "sweep" if gopt.get_str("gran_fire_nl_held") == "sweep" else True
+        self.nl_rtol = gopt.get_real("gran_fire_nl_rtol")
         self.log_stages = gopt.get_bool("gran_log_stages")
 
     def getSolution(self):
@@ -575,17 +576,26 @@ class Fire:
         dt_min = 0.02 * dt0
         v, dt, alpha, n_pos = self._at_rest(sysm.n_owned, dt0)
         nlm = sysm.nonlocal_model
+        coupled = nlm is not None and nlm.active and not sysm.nl_frozen
         # coupled nonlocal: gamma_NL re-solved every lag-th iteration, held in between
-        lag = self.lag_start if nlm is not None and nlm.active and not sysm.nl_frozen else 1
+        lag = self.lag_start if coupled else 1
         held, watch = lag > 1, HoldWatch()
+        # far from the balance gamma_NL need not be solved to TOL2 (-gran_fire_nl_rtol):
+        # a factor on TOL2 per unit of coupled residual
+        rtol = self.nl_rtol * sysm.r_mean / nlm.tol if coupled else 0.0
         try:
             it = 0
             while True:
                 if held:
                     sysm.nl_frozen = self.nl_held if it % lag else False
+                if rtol and it:
+                    nlm.loose = max(1.0, rtol * eq.last_residual)
                 r = eq._reason(it)
-                if r == 1 and sysm.nl_frozen:
-                    sysm.nl_frozen = False   # the balance counts with gamma_NL solved at x
+                if r == 1 and (sysm.nl_frozen or (rtol and nlm.loose > 1.0)):
+                    # the balance counts with gamma_NL solved at x, to TOL2
+                    sysm.nl_frozen = False
+                    if rtol:
+                        nlm.tighten()
                     r = eq._reason(it)
                 if r != 0:
                     return r == 1, STOP_REASON[r], it, 0
@@ -648,6 +658,8 @@ class Fire:
                     sysm.rebuild()
                 it += 1
         finally:
+            if rtol:
+                nlm.tighten()
             if held:
                 sysm.nl_frozen = False
                 # the next solves (the next load steps) hold as long as this one ended with:

@@ -49,6 +49,7 @@ class NonlocalModel:
     def __init__(self, system, model: dict, active=True):
         gopt = _options()
         self.tol = model["nonlocal_tol"] * system.r_mean
+        self.loose = 1.0         # the coupled FIRE's factor on tol, far from its balance
         self.scale = model.get("nonlocal_scale", 1.0)
         self.threshold = model["auto_threshold"]
         self.active = active
@@ -282,7 +283,7 @@ class NonlocalModel:
         gmax = self._g.norm(PETSc.NormType.INFINITY)
         if not (np.isfinite(fmax) and np.isfinite(gmax)) or gmax > self._blowup:
             return PETSc.SNES.ConvergedReason.DIVERGED_FNORM_NAN
-        if it > 0 and fmax < self.tol:
+        if it > 0 and fmax < self.tol * self.loose:
             return PETSc.SNES.ConvergedReason.CONVERGED_FNORM_ABS
         if it >= self.max_sweeps:
             return PETSc.SNES.ConvergedReason.DIVERGED_MAX_IT
@@ -320,6 +321,12 @@ class NonlocalModel:
             return self.gamma_nl, self.gamma_nl_w
         finally:
             EV_SWEEP.end()
+
+    def tighten(self):
+        """Back to TOL2; a gamma_NL solved looser no longer counts as solved at its x."""
+        if self.loose != 1.0:
+            self.loose = 1.0
+            self.version += 1
 
     def sweep(self, system, x, geom):
         """One Picard sweep from the last gamma_NL at the overlaps of x, with the sweep

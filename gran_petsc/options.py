@@ -68,6 +68,9 @@ GRAN_OPTIONS = {
     "gran_fire_nl_held": ("frozen", "nonlocal, coupled FIRE: gamma_NL between its solves: "
                           "frozen (as last solved) or sweep (one sweep per iteration from the "
                           "last gamma_NL, at the current overlaps and the last solve's angles)"),
+    "gran_fire_nl_rtol": ("1e-4", "nonlocal, coupled FIRE: its gamma_NL solves stop at "
+                          "max(TOL2, this x the coupled force residual) (in mean radii); the "
+                          "balance is checked at TOL2; 0: always TOL2"),
     "gran_lbfgs_m": ("10", "lbfgs: curvature pairs kept"),
     "gran_skin": ("0.2", "Verlet skin, in mean radii"),
     "gran_shift": ("0", "diagonal shift of K, in mean contact stiffness (Levenberg-like)"),
@@ -114,7 +117,7 @@ CHECKS = {
     "gran_fallback_nonlocal": ("hertz-first", "coupled", "frozen", "outer"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
     "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),
-    "gran_fire_nl_held": ("frozen", "sweep"),
+    "gran_fire_nl_held": ("frozen", "sweep"), "gran_fire_nl_rtol": ("real", *NONNEG),
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),
     "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),
     "gran_mat_type": ("auto", "aij", "baij"), "gran_monitor": "bool",

@@ -604,6 +604,28 @@ def test_swept_hold_needs_no_halving_in_a_compacted_bed(tmp_path):
             assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5), key
 
 
+def test_loose_gamma_nl_far_from_balance_ends_at_the_same_equilibrium(tmp_path):
+    """-gran_fire_nl_rtol: the coupled FIRE's gamma_NL solves stop at max(TOL2, rtol x the
+    coupled residual), the balance is checked at TOL2.  On the compacted bed, gamma_NL
+    re-solved every iteration: the same iterations and equilibrium with half the sweeps or
+    fewer (2,808 -> 1,184 in step 0)."""
+    bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
+    scene = die_scene(bed, 2.5, -2.7755575615628914e-17, 2.4316308947134724, 0.8598776335656,
+                      1, NONLOCAL)
+    opts = ("-gran_max_cuts", "0", "-gran_fire_nl_every", "1")
+    out, _ = run_scene(tmp_path, scene, np_=2, timeout=600, extra=opts)
+    ref, _ = run_scene(tmp_path, scene, np_=2, out="tight", timeout=600,
+                       extra=opts + ("-gran_fire_nl_rtol", "0"))
+    rows, ref_rows = read_summary(out), read_summary(ref)
+    assert len(rows) == len(ref_rows) == 2
+    for a, b in zip(ref_rows, rows):
+        assert float(b["residual"]) < 1e-6
+        assert int(b["nl_sweeps"]) < 0.5 * int(a["nl_sweeps"])
+        assert abs(int(b["newton_its"]) - int(a["newton_its"])) <= 0.05 * int(a["newton_its"])
+        for key in ("p_top", "p_wall", "z_mean"):
+            assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-6), key
+
+
 def _checkpoint_attrs(out):
     import h5py
 
