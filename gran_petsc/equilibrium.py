@@ -517,8 +517,9 @@ class Fire:
     starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is re-solved every
     -gran_fire_nl_every iterations and held in between (the hold halves when the coupled
     residual grows: HoldWatch), or swept once per iteration in between
-    (-gran_fire_nl_held sweep); convergence is accepted only with gamma_NL solved at the
-    final x.
+    (-gran_fire_nl_held sweep); each solve stops at max(TOL2, -gran_fire_nl_rtol x the
+    coupled residual) mean radii; convergence is accepted only with gamma_NL solved to TOL2
+    at the final x.
     """
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
