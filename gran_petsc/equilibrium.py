@@ -648,8 +648,9 @@ class Fire:
                 nl = sysm.contacts.nl
                 xo = x.reshape(-1, 3)
                 # before the step: the evaluation's, unless FIRE just stepped back
+                clipped = xo + step * min(1.0, dmax / big) if big > 0 else xo
                 moved = max(ev.moved if P > 0 else nl.max_displacement(xo),
-                            nl.max_displacement(xo + step * min(1.0, dmax / big) if big > 0 else xo))
+                            nl.max_displacement(clipped))
                 big, moved = part.max_array([big, moved])
                 if big > dmax:
                     step *= dmax / big
