@@ -273,6 +273,16 @@ class NonlocalModel:
         self._sf.reduceEnd(MPI.DOUBLE, leafdata, root, MPI.SUM)
         return root, g_all
 
+    def _load(self, system, geom):
+        """The overlaps and contact state the map G evaluates the law at (this x)."""
+        c = self._contacts = system.contacts
+        self._gamma_all = np.concatenate([geom[2], geom[4]])
+        self._nH_all = np.concatenate([c.nH, c.nHw])
+
+    def _owned_gamma(self):
+        """The last gamma_NL of the owned contacts (the warm start)."""
+        return np.concatenate([self.gamma_nl, self.gamma_nl_w])[self.own_local]
+
     def _residual(self, _snes, G, F):
         g = G.getArray(readonly=True)
         new, _ = self._G(g)
@@ -295,14 +305,10 @@ class NonlocalModel:
             return np.zeros(self.m), np.zeros(self.k)
         EV_SWEEP.begin()
         try:
-            c = system.contacts
-            self._contacts = c
-            self._gamma_all = np.concatenate([geom[2], geom[4]])
-            self._nH_all = np.concatenate([c.nH, c.nHw])
+            self._load(system, geom)
             self._M = self._matrix(system, geom)
             self._blowup = system.r_mean   # gamma_NL of a radius: no physical solution
-            g0 = np.concatenate([self.gamma_nl, self.gamma_nl_w])[self.own_local]
-            self._g.setArray(g0)
+            self._g.setArray(self._owned_gamma())
             self._snes.solve(None, self._g)
             reason = self._snes.getConvergedReason()
             its = self._snes.getIterationNumber()
@@ -339,12 +345,8 @@ class NonlocalModel:
             return self.solve(system, x, geom)
         EV_SWEEP.begin()
         try:
-            c = system.contacts
-            self._contacts = c
-            self._gamma_all = np.concatenate([geom[2], geom[4]])
-            self._nH_all = np.concatenate([c.nH, c.nHw])
-            g0 = np.concatenate([self.gamma_nl, self.gamma_nl_w])[self.own_local]
-            new, _ = self._G(g0)
+            self._load(system, geom)
+            new, _ = self._G(self._owned_gamma())
             bad = not np.all(np.isfinite(new)) or np.abs(new).max(initial=0.0) > system.r_mean
             if not system.part.max(float(bad)):
                 g_all = self._spread(new)
@@ -361,9 +363,7 @@ class NonlocalModel:
         would make, sum |P(delta + gNL) - P(delta)| / sum P."""
         c = system.contacts
         geom = c.geometry(ev.x, system.walls)
-        self._contacts = c
-        self._gamma_all = np.concatenate([geom[2], geom[4]])
-        self._nH_all = np.concatenate([c.nH, c.nHw])
+        self._load(system, geom)
         self._M = self._matrix(system, geom)
         own, _ = self._G(np.zeros(self.n_own))
         g_all = self._spread(own)

@@ -552,6 +552,13 @@ def test_hold_watch_tells_a_growing_oscillation_from_a_transient():
     assert _watch(stuck) == [(5000, "stuck")]   # then its best is 0.4: no second halving
 
 
+def _compacted_scene(final_density, steps):
+    """The 5,000-sphere nonlocal study's equilibrium at rho 0.8568 (its step 79) in its die."""
+    bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
+    return die_scene(bed, 2.5, -2.7755575615628914e-17, 2.4316308947134724, final_density,
+                     steps, NONLOCAL)
+
+
 def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
     """The 5,000-sphere nonlocal study's equilibrium at rho 0.8568 (its step 79) and its next
     increment: the coupled FIRE from the step's Hertz equilibrium, holding gamma_NL for 10
@@ -559,9 +566,7 @@ def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
     every increment cut); the hold halves and the step converges to the equilibrium that
     gamma_NL solved at every iteration gives, on 2 ranks and on 1.  The punch forces balance
     (frictionless walls)."""
-    bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
-    scene = die_scene(bed, 2.5, -2.7755575615628914e-17, 2.4316308947134724, 0.8598776335656,
-                      1, NONLOCAL)
+    scene = _compacted_scene(0.8598776335656, 1)
     stages = ("-gran_log_stages", "-gran_max_cuts", "0")
     out, p = run_scene(tmp_path, scene, np_=2, extra=stages, timeout=600)
     assert "fire: gamma_NL held 5 iterations" in p.stdout
@@ -586,9 +591,7 @@ def test_swept_hold_needs_no_halving_in_a_compacted_bed(tmp_path):
     (-gran_fire_nl_held sweep): the held feedback no longer lags, so the hold of 10 stays
     and the step converges to the equilibrium that gamma_NL solved at every iteration
     gives."""
-    bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
-    scene = die_scene(bed, 2.5, -2.7755575615628914e-17, 2.4316308947134724, 0.8598776335656,
-                      1, NONLOCAL)
+    scene = _compacted_scene(0.8598776335656, 1)
     stages = ("-gran_log_stages", "-gran_max_cuts", "0")
     out, p = run_scene(tmp_path, scene, np_=2, timeout=600,
                        extra=stages + ("-gran_fire_nl_held", "sweep"))
@@ -609,9 +612,7 @@ def test_loose_gamma_nl_far_from_balance_ends_at_the_same_equilibrium(tmp_path):
     coupled residual), the balance is checked at TOL2.  On the compacted bed, gamma_NL
     re-solved every iteration: the same iterations and equilibrium with half the sweeps or
     fewer (2,808 -> 1,184 in step 0)."""
-    bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
-    scene = die_scene(bed, 2.5, -2.7755575615628914e-17, 2.4316308947134724, 0.8598776335656,
-                      1, NONLOCAL)
+    scene = _compacted_scene(0.8598776335656, 1)
     opts = ("-gran_max_cuts", "0", "-gran_fire_nl_every", "1")
     out, _ = run_scene(tmp_path, scene, np_=2, timeout=600, extra=opts)
     ref, _ = run_scene(tmp_path, scene, np_=2, out="tight", timeout=600,
@@ -639,10 +640,8 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
     the hold halves in step 1; a run stopped after step 1 and resumed does step 2 as the
     uninterrupted run does (held 5, 1,214 iterations; resumed at the option's 10 it halved
     again after 3,500 iterations and took 4,020)."""
-    bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
     rho1 = 0.8598776335656
-    scene = die_scene(bed, 2.5, -2.7755575615628914e-17, 2.4316308947134724,
-                      1 / (2 / rho1 - 1 / 0.8567638032), 2, NONLOCAL)
+    scene = _compacted_scene(1 / (2 / rho1 - 1 / 0.8567638032), 2)
     stages = ("-gran_log_stages", "-gran_max_cuts", "0")
     ref, p = run_scene(tmp_path, scene, np_=2, out="ref", extra=stages, timeout=600)
     assert p.stdout.count("fire: gamma_NL held 5 iterations") == 1
