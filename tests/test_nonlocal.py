@@ -302,6 +302,26 @@ tolerance = 1e-8
     assert st["contacts/force"][pp][0] == pytest.approx(Q, rel=1e-6)
 
 
+def test_auto_switches_by_its_estimate(tmp_path):
+    """contact = "auto" on the jammed 500 bed: a threshold below the estimate (one sweep
+    changes the total force by ~13 %) switches at step 0 and gives the nonlocal run; one
+    above it stays Hertz."""
+    tail = '[model]\ncontact = "{}"\nauto_threshold = {}\n'
+    nl, _ = run_scene(tmp_path, bed500_scene(0.70, 3, tail.format("nonlocal", 0.01)), out="nl")
+    low, p = run_scene(tmp_path, bed500_scene(0.70, 3, tail.format("auto", 1e-9)), out="low")
+    assert "step 0: auto -> nonlocal" in p.stdout
+    high, p = run_scene(tmp_path, bed500_scene(0.70, 3, tail.format("auto", 0.9)), out="high")
+    assert "auto -> nonlocal" not in p.stdout
+    a, b, c = read_summary(nl), read_summary(low), read_summary(high)
+    assert len(a) == len(b) == len(c) == 4
+    for ra, rb, rc in zip(a, b, c):
+        assert rb["model"] == "nonlocal" and rc["model"] == "hertz"
+        for key in ("p_top", "p_wall", "z_mean"):
+            assert float(rb[key]) == pytest.approx(float(ra[key]), rel=1e-8), key
+    # the nonlocal forces are larger: at rho 0.70, 58.6 against 43.2 MPa
+    assert float(b[-1]["p_top"]) > 1.2 * float(c[-1]["p_top"])
+
+
 def test_fold_stops_cleanly(tmp_path):
     """nu = 0.49: the nonlocal law has no solution past d = delta/2R ~ 0.83; pushing beyond
     stops the run at the last converged step with a clear message."""
