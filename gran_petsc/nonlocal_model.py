@@ -18,8 +18,8 @@ and reduces the ghost side's half-sum back to the owner.
 
 Vectorized over triplets (pairs of half-edges meeting at an owned particle): which contacts
 meet where is kept until the neighbor list or the reach changes; at each position x the
-angles give the compliances, a CSR matrix M (receiving contact x source contact), and a
-sweep at fixed x is one product M @ P.
+angles give the compliances, a CSR matrix M (receiving half-edge x source contact), and a
+sweep at fixed x is one product M @ P, summed over each contact's two half-edges.
 """
 
 from __future__ import annotations
@@ -170,7 +170,8 @@ class NonlocalModel:
         The half-edges are ordered by the degree of their particle, then by particle, so the
         particles of one degree d hold a stack of d x d blocks (cosines by one batched
         product: the matrix at 40,000 spheres in 38 ms, 64 gathering each triplet's normals);
-        perm takes the off-diagonal block entries to the sweep matrix's CSR order."""
+        the sweep matrix's rows are the half-edges, its entries the blocks' off-diagonal
+        ones in their order."""
         c = system.contacts
         no = system.n_owned
         oa, ob = np.flatnonzero(c.owned_a), np.flatnonzero(c.owned_b)
@@ -184,39 +185,41 @@ class NonlocalModel:
         order = np.lexsort((p, deg[p]))                        # by degree, then particle
         p, con, sign = p[order], con[order], sign[order]
         dp = deg[p]
-        # one pass per degree present (a few dozen at most), vectorized within each
-        groups, recv, src, pos, f0 = [], [], [], [], 0
+        nc = self.m + self.k
+        # the sweep matrix has a row per half-edge (its contact's sum at that particle; a
+        # bincount adds a contact's two), so its CSR order is the blocks' order without
+        # their diagonals: no sort, and each position's values are one ordered gather (a
+        # row per contact took an argsort of 2.5 million entries and a scattered gather)
+        nh, off, cols, groups, f0 = len(p), [], [], [], 0
+        # one pass per degree present (a few dozen at most), vectorized within each: the
+        # d x d blocks of the nq particles of degree d, their off-diagonal (i, j)
         for d in np.unique(dp[dp >= 2]):
             d = int(d)
             h0 = int(np.searchsorted(dp, d))
             nq = int(np.searchsorted(dp, d, side="right") - h0) // d
-            q, i, j = np.indices((nq, d, d)).reshape(3, -1)
-            off = i != j       # a contact is not its own source
-            recv.append(h0 + d * q[off] + i[off])
-            src.append(h0 + d * q[off] + j[off])
-            pos.append(f0 + np.flatnonzero(off))
+            i, j = np.nonzero(~np.eye(d, dtype=bool))   # a contact is not its own source
+            q = d * np.arange(nq)[:, None]
+            off.append((f0 + d * q + d * i + j).ravel())
+            cols.append(con[(h0 + q + j).ravel()])
             pq = p[h0:h0 + nq * d:d]
             b = nonlocal_coefficients(c.E[pq], c.nu[pq], c.r[pq])
             groups.append((d, nq, h0, f0, tuple(self.scale * bi[:, None, None] for bi in b)))
             f0 += nq * d * d
         cat = lambda a: np.concatenate(a) if a else np.zeros(0, np.int64)  # noqa: E731
-        recv, src, pos = cat(recv), cat(src), cat(pos)
-        # sweep matrix: row = receiving contact, column = source contact; no duplicates (a
-        # source at both ends of a contact is the contact itself, excluded), CSR order
-        rows = con[recv]
-        t = np.argsort(rows, kind="stable")
-        nc = self.m + self.k
-        indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=nc))])
+        indptr = np.zeros(nh + 1, np.int64)
+        np.cumsum(dp - 1, out=indptr[1:])          # degree-1 half-edges: empty rows
         self._st = {
             "near": near, "near_w": near_w, "con": con, "sign": sign,
-            "groups": groups, "n_full": f0, "perm": pos[t],
+            "groups": groups, "n_full": f0, "off": cat(off),
             # built once; each position only replaces its values
-            "M": sparse.csr_matrix((np.zeros(len(t)), con[src[t]], indptr), shape=(nc, nc)),
+            "M": sparse.csr_matrix((np.zeros(int(indptr[-1])), cat(cols), indptr),
+                                   shape=(nh, nc)),
         }
 
     def _matrix(self, system, geom):
-        """The sweep matrix at this x: M[c, k] = compliance of contact k's force at contact
-        c's particle, so that M @ P gives each contact's local part of gamma_NL."""
+        """The sweep matrix at this x: M[h, k] = compliance of contact k's force at half-edge
+        h's particle, so that M @ P, summed over each contact's half-edges (self._rows),
+        gives each contact's local part of gamma_NL."""
         n, _, gamma, nw, gw, _, _ = geom
         near = gamma > -system.margin     # reach: contacts the largest plausible gamma_NL
         near_w = gw > -system.margin      # could close
@@ -239,13 +242,14 @@ class NonlocalModel:
             blk = full[f0:f0 + nq * d * d].reshape(nq, d, d)
             np.matmul(U, U.transpose(0, 2, 1), out=blk)        # cos theta
             # s = sin(theta/2) = sqrt((1 - cos)/2), kept off 0 (the compliance has 1/s;
-            # the diagonal, cos = 1, is dropped by perm)
+            # the diagonal, cos = 1, is dropped by off)
             np.subtract(1.0, blk, out=blk)
             blk *= 0.5
             np.maximum(blk, 1e-12, out=blk)
             nonlocal_compliance_at(np.sqrt(blk), b0, b1, b2, out=blk)
         M = st["M"]
-        M.data = full.take(st["perm"])
+        M.data = full.take(st["off"])
+        self._rows = con                   # each row's contact
         return M
 
     def _spread(self, g_own):
@@ -266,7 +270,7 @@ class NonlocalModel:
         P_all, _ = c.law(self._nH_all, self._gamma_all + g_all)
         # each contact's sum over this rank's half-edges; a ghost contact has only its
         # b side here, which goes to the owner
-        local = self._M @ P_all
+        local = np.bincount(self._rows, self._M @ P_all, self.m + self.k)
         root = local[self.own_local]
         leafdata = local[self.ghost_pp]
         self._sf.reduceBegin(MPI.DOUBLE, leafdata, root, MPI.SUM)
