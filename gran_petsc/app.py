@@ -221,10 +221,11 @@ def run(scene_arg, out, resume=False, overwrite=False):
         comp = Compaction(system, solver, path, writer, scene)
         if ckpt is not None:
             system.set_walls(path.walls(first - 1))
-            # a hold halved with gamma_NL frozen in between says nothing of one swept
-            # (checkpoints before -gran_fire_nl_held froze it)
-            if ("fire_nl_hold" in ckpt[0] and comp.cascade.nl_sweep is not None
-                    and int(ckpt[0].get("fire_nl_sweep", 0)) == int(comp.cascade.nl_sweep)):
+            # a hold halved with gamma_NL frozen in between says nothing of one swept or
+            # solved at held angles (checkpoints before -gran_fire_nl_held froze it)
+            code = comp.cascade.nl_held_code
+            if ("fire_nl_hold" in ckpt[0] and code is not None
+                    and int(ckpt[0].get("fire_nl_sweep", 0)) == code):
                 comp.cascade.nl_hold = ckpt[0]["fire_nl_hold"]
         return comp.run(first_step=max(first, 0))
 

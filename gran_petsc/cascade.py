@@ -181,10 +181,11 @@ class Cascade:
             self._fire_solver.lag_start = int(hold)
 
     @property
-    def nl_sweep(self):
-        """Whether that FIRE sweeps gamma_NL between its solves (-gran_fire_nl_held), or None."""
+    def nl_held_code(self):
+        """What that FIRE does with gamma_NL between its solves (-gran_fire_nl_held), as the
+        checkpoint records it: 0 frozen, 1 sweep, 2 angles; or None."""
         fire = self._fire_solver
-        return fire.nl_held == "sweep" if fire is not None else None
+        return {True: 0, "sweep": 1, "angles": 2}[fire.nl_held] if fire is not None else None
 
     @property
     def _fire_solver(self):

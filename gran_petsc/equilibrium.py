@@ -517,9 +517,10 @@ class Fire:
     starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is re-solved every
     -gran_fire_nl_every iterations and held in between (the hold halves when the coupled
     residual grows: HoldWatch), or swept once per iteration in between
-    (-gran_fire_nl_held sweep); each solve stops at max(TOL2, -gran_fire_nl_rtol x the
-    coupled residual) mean radii; convergence is accepted only with gamma_NL solved to TOL2
-    at the final x.
+    (-gran_fire_nl_held sweep), or solved at every iteration with the angles (the sweep
+    matrix) held in between (-gran_fire_nl_held angles); each solve stops at max(TOL2,
+    -gran_fire_nl_rtol x the coupled residual) mean radii; convergence is accepted only with
+    gamma_NL solved to TOL2 at the final x.
     """
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
@@ -530,7 +531,8 @@ class Fire:
         self.mass = gopt.get_str("gran_fire_mass")
         self.restart = gopt.get_int("gran_fire_restart")
         self.nl_every = self.lag_start = gopt.get_int("gran_fire_nl_every")
-        self.nl_held = "sweep" if gopt.get_str("gran_fire_nl_held") == "sweep" else True
+        held = gopt.get_str("gran_fire_nl_held")
+        self.nl_held = True if held == "frozen" else held
         self.nl_rtol = gopt.get_real("gran_fire_nl_rtol")
         self.log_stages = gopt.get_bool("gran_log_stages")
 

@@ -220,7 +220,7 @@ class Compaction:
         hold = self.cascade.nl_hold
         if hold is not None:
             state["fire_nl_hold"] = hold
-            state["fire_nl_sweep"] = int(self.cascade.nl_sweep)
+            state["fire_nl_sweep"] = self.cascade.nl_held_code
         self.writer.write_step(step, {"rho": row["rho"], "lam": lam}, ev, wf, points, row,
                                *gnl, keep=keep, state=state)
         STAGE_OUTPUT.pop()

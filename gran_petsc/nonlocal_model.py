@@ -303,14 +303,16 @@ class NonlocalModel:
             return PETSc.SNES.ConvergedReason.DIVERGED_MAX_IT
         return 0
 
-    def solve(self, system, x, geom):
-        """gamma_NL at positions x (geometry geom), warm-started; returns (pp, wall) arrays."""
+    def solve(self, system, x, geom, held_angles=False):
+        """gamma_NL at positions x (geometry geom), warm-started; returns (pp, wall) arrays.
+        held_angles: at the last solve's sweep matrix (its angles), unless the list changed."""
         if not self.active:
             return np.zeros(self.m), np.zeros(self.k)
         EV_SWEEP.begin()
         try:
             self._load(system, geom)
-            self._M = self._matrix(system, geom)
+            if not (held_angles and self._st is not None):
+                self._M = self._matrix(system, geom)
             self._blowup = system.r_mean   # gamma_NL of a radius: no physical solution
             self._g.setArray(self._owned_gamma())
             self._snes.solve(None, self._g)

@@ -66,8 +66,10 @@ GRAN_OPTIONS = {
                            "all) or stays 10x above its best for 5,000 iterations; the force "
                            "balance is always checked with gamma_NL solved at x"),
     "gran_fire_nl_held": ("frozen", "nonlocal, coupled FIRE: gamma_NL between its solves: "
-                          "frozen (as last solved) or sweep (one sweep per iteration from the "
-                          "last gamma_NL, at the current overlaps and the last solve's angles)"),
+                          "frozen (as last solved), sweep (one sweep per iteration from the "
+                          "last gamma_NL, at the current overlaps and the last solve's angles) "
+                          "or angles (solved at every iteration, at the last solve's angles: "
+                          "only the sweep matrix is held)"),
     "gran_fire_nl_rtol": ("1e-4", "nonlocal, coupled FIRE: its gamma_NL solves stop at "
                           "max(TOL2, this x the coupled force residual) (in mean radii); the "
                           "balance is checked at TOL2; 0: always TOL2"),
@@ -117,7 +119,7 @@ CHECKS = {
     "gran_fallback_nonlocal": ("hertz-first", "coupled", "frozen", "outer"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
     "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),
-    "gran_fire_nl_held": ("frozen", "sweep"), "gran_fire_nl_rtol": ("real", *NONNEG),
+    "gran_fire_nl_held": ("frozen", "sweep", "angles"), "gran_fire_nl_rtol": ("real", *NONNEG),
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),
     "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),
     "gran_mat_type": ("auto", "aij", "baij"), "gran_monitor": "bool",

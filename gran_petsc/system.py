@@ -127,11 +127,12 @@ class ParticleSystem:
     def evaluate(self, X=None, frozen=None) -> Evaluation:
         """Contact state at X.  With the nonlocal model, gamma_NL is solved at X (warm
         start), or with frozen=True kept at its last solved value (the paper's Algorithm 1
-        freezes it during an x-step), or with frozen="sweep" swept once from it (the coupled
-        FIRE's held iterations, -gran_fire_nl_held sweep)."""
+        freezes it during an x-step), or with frozen="sweep" swept once from it, or with
+        frozen="angles" solved at the last solve's angles (the coupled FIRE's held
+        iterations, -gran_fire_nl_held)."""
         X = self.X if X is None else X
         frozen = self.nl_frozen if frozen is None else frozen
-        frozen = "sweep" if frozen == "sweep" else bool(frozen)
+        frozen = frozen if frozen in ("sweep", "angles") else bool(frozen)
         x = self.halo.gather(X)
         nl = self.nonlocal_model
         tag = (frozen, nl.version) if nl is not None and nl.active else None
@@ -152,7 +153,7 @@ class ParticleSystem:
             try:
                 gnl, gnl_w = ((nl.gamma_nl, nl.gamma_nl_w) if frozen is True
                               else nl.sweep(self, x, geom) if frozen == "sweep"
-                              else nl.solve(self, x, geom))
+                              else nl.solve(self, x, geom, frozen == "angles"))
             except NonlocalFold:
                 fold = True
                 gnl, gnl_w = nl.gamma_nl, nl.gamma_nl_w

@@ -606,25 +606,28 @@ def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
                 assert float(r[key]) == pytest.approx(float(a[key]), rel=1e-5), key
 
 
-def test_swept_hold_needs_no_halving_in_a_compacted_bed(tmp_path):
-    """The compacted bed above with gamma_NL swept once per held iteration instead of frozen
-    (-gran_fire_nl_held sweep): the held feedback no longer lags, so the hold of 10 stays
+def test_held_gamma_nl_without_lag_needs_no_halving_in_a_compacted_bed(tmp_path):
+    """The compacted bed above with gamma_NL swept once per held iteration
+    (-gran_fire_nl_held sweep), or solved at every iteration at the last solve's angles
+    (angles), instead of frozen: the held feedback no longer lags, so the hold of 10 stays
     and the step converges to the equilibrium that gamma_NL solved at every iteration
-    gives."""
+    gives (angles: 884 iterations where frozen took 3,126)."""
     scene = _compacted_scene(0.8598776335656, 1)
     stages = ("-gran_log_stages", "-gran_max_cuts", "0")
-    out, p = run_scene(tmp_path, scene, np_=2, timeout=600,
-                       extra=stages + ("-gran_fire_nl_held", "sweep"))
-    assert "fire: gamma_NL held" not in p.stdout
     ref, _ = run_scene(tmp_path, scene, np_=2, out="every1", timeout=600,
                        extra=stages + ("-gran_fire_nl_every", "1"))
-    rows, ref_rows = read_summary(out), read_summary(ref)
-    assert len(rows) == len(ref_rows) == 2
-    for a, b in zip(ref_rows, rows):
-        assert float(b["residual"]) < 1e-6
-        assert float(b["p_top"]) == pytest.approx(float(b["p_bottom"]), rel=1e-6)
-        for key in ("p_top", "p_wall", "z_mean"):
-            assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5), key
+    ref_rows = read_summary(ref)
+    for mode in ("sweep", "angles"):
+        out, p = run_scene(tmp_path, scene, np_=2, out=mode, timeout=600,
+                           extra=stages + ("-gran_fire_nl_held", mode))
+        assert "fire: gamma_NL held" not in p.stdout
+        rows = read_summary(out)
+        assert len(rows) == len(ref_rows) == 2
+        for a, b in zip(ref_rows, rows):
+            assert float(b["residual"]) < 1e-6
+            assert float(b["p_top"]) == pytest.approx(float(b["p_bottom"]), rel=1e-6)
+            for key in ("p_top", "p_wall", "z_mean"):
+                assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5), (mode, key)
 
 
 def test_loose_gamma_nl_far_from_balance_ends_at_the_same_equilibrium(tmp_path):
