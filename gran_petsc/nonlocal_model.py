@@ -69,6 +69,7 @@ class NonlocalModel:
         self.failed = None       # message of the last fold / divergence
         self._keys = None
         self._st = None          # triplet structure of the current neighbor list
+        self._M = self._rows = None   # the last sweep matrix, and each of its rows' contact
         self._snes = None
         self._sf = None
         self._g = self._f = None
