@@ -189,14 +189,21 @@ def main(argv=None):
     if args.np_ > 1:
         cmd = ["mpirun", "-n", str(args.np_), *cmd]
     cmd = ["timeout", "-k", "30", str(int(args.budget)), *cmd]
-    log = out / "run.log"
+    # the invocation writes its own log under bench/work and appends it to the committed
+    # run.log when it ends: a git operation that rewrites run.log meanwhile (stash, checkout)
+    # would leave the run writing into the old, unlinked file
+    live, log = wd / "invocation.log", out / "run.log"
     env = dict(os.environ, **common.MPI_ENV)
     l0, t0 = common.load1(), time.perf_counter()
-    with open(log, "a") as fh:
-        fh.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')}  {shlex.join(cmd)}\n")
-        fh.flush()
-        p = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env,
-                           cwd=str(common.ROOT))
+    try:
+        with open(live, "w") as fh:
+            fh.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')}  {shlex.join(cmd)}\n")
+            fh.flush()
+            p = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env,
+                               cwd=str(common.ROOT))
+    finally:
+        with open(log, "a") as dst:
+            dst.write(live.read_text())
     wall = time.perf_counter() - t0
     rows = common.read_summary(run_dir)
     if (run_dir / "summary.csv").exists():
@@ -206,7 +213,7 @@ def main(argv=None):
               130: "interrupted (resume with the same command)"}.get(
         p.returncode, f"killed by signal {-p.returncode}" if p.returncode < 0
         else f"exit {p.returncode}")
-    if p.returncode == 1 and "gran-petsc: interrupted" in _tail(log):
+    if p.returncode == 1 and "gran-petsc: interrupted" in _tail(live):
         status = "interrupted (resume with the same command)"   # mpirun's own code is 1
     last = rows[-1] if rows else {}
     row = {"tag": tag, "n": args.n, "model": args.model, "nu": args.nu, "np": args.np_,
