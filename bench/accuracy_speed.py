@@ -65,17 +65,22 @@ def configs(model, quick):
                             ["-gran_method", m, "-gran_ftol", "1e-6", "-ksp_type", "cg", *popts],
                             {}))
         return out
-    tols = (1e-6, 1e-10) if quick else (1e-6, 1e-8, 1e-10)
-    for nm in ("anderson", "picard"):
-        for t in tols:
-            out.append((f"lm ftol 1e-6 {nm} nltol {t:g}",
-                        ["-gran_ftol", "1e-6", "-gran_nl_method", nm], {"nonlocal_tol": t}))
+    # nonlocal: the default path (FIRE: the Hertz equilibrium, then coupled FIRE; the method
+    # checks) and one knob of it changed at a time
+    out.append(("default", [], {}))
+    for t in ((1e-6,) if quick else (1e-6, 1e-8)):
+        out.append((f"nltol {t:g}", [], {"nonlocal_tol": t}))
+    out.append(("picard", ["-gran_nl_method", "picard"], {}))
+    for held in ("sweep", "angles"):
+        out.append((f"fire_nl_held {held}", ["-gran_fire_nl_held", held], {}))
+    out.append(("fire_nl_every 1", ["-gran_fire_nl_every", "1"], {}))
+    out.append(("fire_nl_rtol 0", ["-gran_fire_nl_rtol", "0"], {}))
     if not quick:
         for f in ("1e-4", "1e-8"):
-            out.append((f"lm ftol {f} anderson nltol 1e-10",
-                        ["-gran_ftol", f, "-gran_nl_method", "anderson"], {"nonlocal_tol": 1e-10}))
-        out.append(("lm ftol 1e-6 anderson nl_solver outer",
-                    ["-gran_ftol", "1e-6", "-gran_nl_solver", "outer"], {"nonlocal_tol": 1e-10}))
+            out.append((f"ftol {f}", ["-gran_ftol", f], {}))
+        out.append(("fallback_nonlocal coupled", ["-gran_fallback_nonlocal", "coupled"], {}))
+        out.append(("step_start method (lm + jfnk first)", ["-gran_step_start", "method"], {}))
+        out.append(("nl_solver outer", ["-gran_nl_solver", "outer"], {}))
     return out
 
 
