@@ -50,19 +50,25 @@ def configs(model, quick):
     """(name, petsc options, scene extras) of every configuration of a model."""
     out = []
     if model == "hertz":
+        # the default path (FIRE to 1e-3, FIRE on to ftol, LM checks), then each method alone
+        # from the step's start (-gran_step_start method; FIRE only if it fails)
+        for f in ("1e-4", "1e-6", "1e-8"):
+            out.append((f"default ftol {f}", ["-gran_ftol", f], {}))
+        first = ["-gran_step_start", "method"]
         meths = ["lm", "newtontr", "fire"] if quick else METHODS
         for m in meths:
             for f in ("1e-4", "1e-6", "1e-8"):
                 if quick and m == "fire" and f != "1e-4":
                     continue
-                out.append((f"{m} ftol {f}", ["-gran_method", m, "-gran_ftol", f], {}))
+                out.append((f"{m} ftol {f}", ["-gran_method", m, *first, "-gran_ftol", f], {}))
         pcs = [("jacobi", ["-pc_type", "jacobi"]),
                ("bjacobi+icc", ["-pc_type", "bjacobi", "-sub_pc_type", "icc"]),
                ("gamg", ["-pc_type", "gamg"])]
         for m in (["lm"] if quick else ["lm", "newtontr", "newtonls"]):
             for pname, popts in pcs:
                 out.append((f"{m} ftol 1e-6 cg+{pname}",
-                            ["-gran_method", m, "-gran_ftol", "1e-6", "-ksp_type", "cg", *popts],
+                            ["-gran_method", m, *first, "-gran_ftol", "1e-6", "-ksp_type", "cg",
+                             *popts],
                             {}))
         return out
     # nonlocal: the default path (FIRE: the Hertz equilibrium, then coupled FIRE; the method
