@@ -250,7 +250,7 @@ def main():
                     rows.append(cell(m, "hertz", nu, rho, hs[rho], ns, args))
                     r = rows[-1]
                     print(f"[stab] hertz {m} nu {nu} rho {rho} 1/{ns}: {r['status']} "
-                          f"its {r['its']} {r['reason']}", flush=True)
+                          f"its {r.get('its', '-')} {r.get('reason', '')}", flush=True)
         save()
     for nu in nl_nus if nl_methods else []:
         st = states("nonlocal", nu, nl_rhos, args)
@@ -266,7 +266,7 @@ def main():
                     rows.append(cell(m, "nonlocal", nu, rho, st[rho], ns, args))
                     r = rows[-1]
                     print(f"[stab] nonlocal {m} nu {nu} rho {rho} 1/{ns}: {r['status']} "
-                          f"its {r['its']} {r['reason']}", flush=True)
+                          f"its {r.get('its', '-')} {r.get('reason', '')}", flush=True)
         save()
     save()
     heatmaps(kept + rows, OUT)
