@@ -13,7 +13,8 @@ jamming 0.59 -> 1):
     gran-petsc run cell.toml -gran_method M -gran_fallback none -gran_max_cuts 0
 
 (one method alone, no FIRE fallback, no increment cuts), and once with the defaults
-("default": lm, FIRE fallback, up to 6 cuts) to show what the default does.  The outcome is
+("default": FIRE first, lm checks, the FIRE fallback, up to 6 cuts) to show what the
+default does.  The outcome is
 converged (with Newton iterations of the step), stalled (max iterations, LM damping blow-up,
 trust-region collapse, line-search failure, or the per-run timeout), or diverged (NaN, fold of
 the nonlocal law, linear solver failure).
