@@ -312,7 +312,7 @@ class NonlocalModel:
         EV_SWEEP.begin()
         try:
             self._load(system, geom)
-            if not (held_angles and self._st is not None):
+            if not (held_angles and self._matrix_current):
                 self._M = self._matrix(system, geom)
             self._blowup = system.r_mean   # gamma_NL of a radius: no physical solution
             self._g.setArray(self._owned_gamma())
@@ -341,6 +341,12 @@ class NonlocalModel:
             self.loose = 1.0
             self.version += 1
 
+    @property
+    def _matrix_current(self):
+        """Whether the last sweep matrix belongs to the current neighbor list (a rebuild
+        drops the triplet structure, and the matrix goes with it)."""
+        return self._st is not None
+
     def sweep(self, system, x, geom):
         """One Picard sweep from the last gamma_NL at the overlaps of x, with the sweep
         matrix of the last solve (angles move far less between solves than forces do): the
@@ -348,7 +354,7 @@ class NonlocalModel:
         sweep that leaves the physical range falls back to a full solve."""
         if not self.active:
             return np.zeros(self.m), np.zeros(self.k)
-        if self._st is None:              # a list rebuild since the last solve
+        if not self._matrix_current:
             return self.solve(system, x, geom)
         EV_SWEEP.begin()
         try:
