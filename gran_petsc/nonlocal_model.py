@@ -33,6 +33,7 @@ from gran_petsc.laws import nonlocal_coefficients, nonlocal_compliance_at
 
 
 EV_SWEEP = PETSc.Log.Event("GranNonlocal")
+EV_MATRIX = PETSc.Log.Event("GranNLMatrix")     # the sweep matrix at a new x (in GranNonlocal)
 
 
 class NonlocalFold(Exception):
@@ -313,7 +314,11 @@ class NonlocalModel:
         try:
             self._load(system, geom)
             if not (held_angles and self._matrix_current):
-                self._M = self._matrix(system, geom)
+                EV_MATRIX.begin()
+                try:
+                    self._M = self._matrix(system, geom)
+                finally:
+                    EV_MATRIX.end()
             self._blowup = system.r_mean   # gamma_NL of a radius: no physical solution
             self._g.setArray(self._owned_gamma())
             self._snes.solve(None, self._g)
