@@ -516,11 +516,11 @@ class Fire:
     moves more than 0.02 mean radii per iteration.  Every -gran_fire_restart iterations FIRE
     starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is re-solved every
     -gran_fire_nl_every iterations and held in between (the hold halves when the coupled
-    residual grows: HoldWatch), or swept once per iteration in between
-    (-gran_fire_nl_held sweep), or solved at every iteration with the angles (the sweep
-    matrix) held in between (-gran_fire_nl_held angles); each solve stops at max(TOL2,
-    -gran_fire_nl_rtol x the coupled residual) mean radii; convergence is accepted only with
-    gamma_NL solved to TOL2 at the final x.
+    residual grows: HoldWatch; the next solve starts at it, -gran_fire_nl_hold_start), or
+    swept once per iteration in between (-gran_fire_nl_held sweep), or solved at every
+    iteration with the angles (the sweep matrix) held in between (-gran_fire_nl_held
+    angles); each solve stops at max(TOL2, -gran_fire_nl_rtol x the coupled residual) mean
+    radii; convergence is accepted only with gamma_NL solved to TOL2 at the final x.
     """
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
@@ -531,6 +531,7 @@ class Fire:
         self.mass = gopt.get_str("gran_fire_mass")
         self.restart = gopt.get_int("gran_fire_restart")
         self.nl_every = self.lag_start = gopt.get_int("gran_fire_nl_every")
+        self.hold_reset = gopt.get_str("gran_fire_nl_hold_start") == "reset"
         held = gopt.get_str("gran_fire_nl_held")
         self.nl_held = True if held == "frozen" else held
         self.nl_rtol = gopt.get_real("gran_fire_nl_rtol")
@@ -668,8 +669,10 @@ class Fire:
                 sysm.nl_frozen = False
                 # the next solves (the next load steps) hold as long as this one ended with:
                 # a compacted bed stays compacted (5,000 spheres, rho 0.88-0.89: doubled
-                # back for each step, the hold halved again after 7,000-17,500 iterations)
-                self.lag_start = lag
+                # back for each step, the hold halved again after 7,000-17,500 iterations);
+                # reset where a solve costs many held iterations (40,000 spheres, step 45:
+                # 1,155 s carried at 1, 291 s from 10, halved to 5 at iteration 6,000)
+                self.lag_start = self.nl_every if self.hold_reset else lag
 
 
 class Lbfgs:

@@ -65,6 +65,11 @@ GRAN_OPTIONS = {
                            "envelope per 500 iterations rose three times in a row, 2x in "
                            "all) or stays 10x above its best for 5,000 iterations; the force "
                            "balance is always checked with gamma_NL solved at x"),
+    "gran_fire_nl_hold_start": ("carried", "nonlocal, coupled FIRE: each solve's hold: "
+                                "carried (as the last solve ended, halvings included, and "
+                                "kept by the checkpoint) or reset (-gran_fire_nl_every at "
+                                "every solve: at 40,000 spheres a hold of 1 costs 89 ms per "
+                                "iteration against 26 ms at 10)"),
     "gran_fire_nl_held": ("frozen", "nonlocal, coupled FIRE: gamma_NL between its solves: "
                           "frozen (as last solved), sweep (one sweep per iteration from the "
                           "last gamma_NL, at the current overlaps and the last solve's angles) "
@@ -119,7 +124,8 @@ CHECKS = {
     "gran_fallback_nonlocal": ("hertz-first", "coupled", "frozen", "outer"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
     "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),
-    "gran_fire_nl_held": ("frozen", "sweep", "angles"), "gran_fire_nl_rtol": ("real", *NONNEG),
+    "gran_fire_nl_held": ("frozen", "sweep", "angles"),
+    "gran_fire_nl_hold_start": ("carried", "reset"), "gran_fire_nl_rtol": ("real", *NONNEG),
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),
     "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),
     "gran_mat_type": ("auto", "aij", "baij"), "gran_monitor": "bool",

@@ -75,6 +75,7 @@ def test_unknown_command_line_option_and_help():
     ("-gran_fire_restart", "-5", "-gran_fire_restart '-5': expected an integer >= 0"),
     ("-gran_fire_nl_every", "0", "-gran_fire_nl_every '0': expected an integer >= 1"),
     ("-gran_fire_nl_held", "lagged", "expected one of frozen, sweep, angles"),
+    ("-gran_fire_nl_hold_start", "kept", "expected one of carried, reset"),
     ("-gran_jfnk_pc_shift", "-1", "-gran_jfnk_pc_shift '-1': expected a finite number >= 0"),
     ("-gran_fallback_nonlocal", "lagged", "expected one of hertz-first, coupled, frozen, outer"),
     ("-gran_lbfgs_m", "0", "-gran_lbfgs_m '0': expected an integer >= 1"),

@@ -658,11 +658,12 @@ def _checkpoint_attrs(out):
 
 
 def test_resume_goes_on_with_the_halved_hold(tmp_path):
-    """The halved gamma_NL hold carries over to the run's later steps, so it is run state:
-    the checkpoint keeps it.  The compacted 5,000-sphere bed of the test above, two steps:
+    """The halved gamma_NL hold carries over to the run's later steps (unless
+    -gran_fire_nl_hold_start reset), so it is run state: the checkpoint keeps it.  The
+    compacted 5,000-sphere bed of the test above, two steps:
     the hold halves in step 1; a run stopped after step 1 and resumed does step 2 as the
-    uninterrupted run does (held 5, 1,214 iterations; resumed at the option's 10 it halved
-    again after 3,500 iterations and took 4,020)."""
+    uninterrupted run does (held 5, 1,224 iterations; resumed at the option's 10, with code
+    of 2026-12-16 morning, it halved again after 3,500 iterations and took 4,020)."""
     rho1 = 0.8598776335656
     scene = _compacted_scene(1 / (2 / rho1 - 1 / 0.8567638032), 2)
     stages = ("-gran_log_stages", "-gran_max_cuts", "0")
@@ -697,3 +698,16 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
     assert float(c[2]["residual"]) < 1e-6
     for key in ("p_top", "p_wall", "z_mean"):
         assert float(c[2][key]) == pytest.approx(float(a[2][key]), rel=1e-5), key
+    # -gran_fire_nl_hold_start reset: each solve starts at 10 again (step 2 from 10: no
+    # halving there, 2,224 iterations against the carried 1,224; the checkpoint says 10)
+    # and ends at the same equilibria
+    reset, p = run_scene(tmp_path, scene, np_=2, out="reset", timeout=600,
+                         extra=stages + ("-gran_fire_nl_hold_start", "reset"))
+    assert p.stdout.count("fire: gamma_NL held 5 iterations") == 1
+    assert _checkpoint_attrs(reset)["fire_nl_hold"] == 10
+    d = read_summary(reset)
+    assert len(d) == 3
+    for ra, rd in zip(a, d):
+        assert float(rd["residual"]) < 1e-6
+        for key in ("p_top", "p_wall", "z_mean"):
+            assert float(rd[key]) == pytest.approx(float(ra[key]), rel=1e-5), key
