@@ -14,10 +14,9 @@ jamming 0.59 -> 1):
 
 (one method alone, no FIRE fallback, no increment cuts), and once with the defaults
 ("default": FIRE first, lm checks, the FIRE fallback, up to 6 cuts) to show what the
-default does.  The outcome is
-converged (with Newton iterations of the step), stalled (max iterations, LM damping blow-up,
-trust-region collapse, line-search failure, or the per-run timeout), or diverged (NaN, fold of
-the nonlocal law, linear solver failure).
+default does.  The outcome is converged (with Newton iterations of the step), stalled (max
+iterations, LM damping blow-up, trust-region collapse, line-search failure, or the per-run
+timeout), or diverged (NaN, fold of the nonlocal law, linear solver failure).
 States: Hertz equilibria from one compaction of the bed with the default solver
 (bench/work/states500/); for Hertz with one material they do not depend on nu (all contact
 constants scale with E/(1-nu^2)), so the same states serve every nu.  Nonlocal: one nonlocal

@@ -661,8 +661,9 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
     """The halved gamma_NL hold carries over to the run's later steps (unless
     -gran_fire_nl_hold_start reset), so it is run state: the checkpoint keeps it.  The
     compacted 5,000-sphere bed of the test above, two steps: the hold halves in step 1; a
-    run stopped after step 1 and resumed does step 2 as the uninterrupted run does (held 5, 1,224 iterations; resumed at the option's 10, with code
-    of 2026-12-16 morning, it halved again after 3,500 iterations and took 4,020)."""
+    run stopped after step 1 and resumed does step 2 as the uninterrupted run does (held 5,
+    1,224 iterations; resumed at the option's 10, with code of 2026-12-16 morning, it halved
+    again after 3,500 iterations and took 4,020)."""
     rho1 = 0.8598776335656
     scene = _compacted_scene(1 / (2 / rho1 - 1 / 0.8567638032), 2)
     stages = ("-gran_log_stages", "-gran_max_cuts", "0")
