@@ -21,8 +21,9 @@ its default linear solver; nonlocal: also nonlocal_tol 1e-12).  Errors at the la
 relative error of the punch pressure p_top, absolute error of Z (bulk), KS distance and L1
 histogram distance of the particle-particle f-bar distributions (results.h5 contacts/fbar).
 Time = sum of the per-step `seconds` in summary.csv (solver time; process start-up not
-included; wall_s also recorded).  Caveat: near jamming the equilibrium is not unique, so a method can converge
-tightly to a different equilibrium than the reference; that shows up as "error" too.
+included; wall_s also recorded).  Caveat: near jamming the equilibrium is not unique, so a
+method can converge tightly to a different equilibrium than the reference; that shows up as
+"error" too.
 
 Outputs in bench/results/accuracy_speed/: points.csv (every run), pareto_<window>_<model>.png.
 """
