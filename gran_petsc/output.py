@@ -7,7 +7,8 @@ Layout (README "Output"):
   results.h5        static data + /steps/<k> -> external link to steps/step_<k>.h5:/
   steps/step_<k>.h5 /particles/x, /walls/{force,point}, /contacts/{i,j,force,overlap,gamma_nl,
                     radius}; attrs step, rho, complete
-  checkpoint.h5     the last converged state (positions, gamma_NL), for --resume
+  checkpoint.h5     the last converged state (positions, gamma_NL) and step 0's positions
+                    (the displacements' origin), for --resume
   jamming.h5        while the punch jams a generated bed: the state before the last punch
                     step or push (punch gap, increment, positions, pushes done, critical
                     zone), so --resume continues an interrupted jamming; removed when the
@@ -113,6 +114,7 @@ def _prepare(out: Path, scene, resume, overwrite) -> int:
             raise UserError(f"--resume: {out} was produced by a different scene "
                             f"(hash {meta.get('scene_hash')} != {scene.hash}); "
                             "use the original scene or a new --out")
+        (out / "steps").mkdir(exist_ok=True)   # may have been deleted to save disk
         return -1  # decided by the caller from the checkpoint
     if out.exists() and any(out.iterdir()):
         ours = [p for p in out.iterdir() if p.name in OUR_FILES]
@@ -337,8 +339,10 @@ class ResultWriter:
                                       "full? the step files are complete; use --resume "
                                       "once fixed") from None
         self.append_summary(row)
+        # x0 too: a folder resumed without its step files keeps the displacements' origin
+        x0 = self.system.part.to_gid_blocks(self.x0)
         self._write_frame(self.out / "checkpoint.h5", {**attrs, **(state or {})},
-                          {"particles/x": particles["particles/x"]},
+                          {"particles/x": particles["particles/x"], "particles/x0": x0},
                           {k: v for k, v in contacts.items()
                            if k in ("contacts/i", "contacts/j", "contacts/gamma_nl")}, {})
 
@@ -493,9 +497,16 @@ def read_jam_state(out: Path):
 
 
 def read_initial_positions(out: Path):
+    """The displacements' origin in bed order: step 0's positions, from its step file or
+    else the checkpoint (which keeps them since 2026-12-16); None when neither has them."""
     h5py = _h5()
     p = Path(out) / "steps" / "step_000000.h5"
-    if not p.exists():
-        return None
-    with h5py.File(p, "r") as f:
-        return f["particles/x"][...]
+    if p.exists():
+        with h5py.File(p, "r") as f:
+            return f["particles/x"][...]
+    p = Path(out) / "checkpoint.h5"
+    if p.exists():
+        with h5py.File(p, "r") as f:
+            if "particles/x0" in f:
+                return f["particles/x0"][...]
+    return None
