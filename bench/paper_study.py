@@ -28,7 +28,12 @@ fitted (the paper's way) and once with rho_c fixed at the measured jamming point
 `postprocess --rho-c start`; files *_rhoc_start.*); --report-only redoes just that.  This
 script writes bench/results/paper_study/<tag>/: the scene, the full log, summary.csv, the
 postprocess summary.md and its fit tables, and runs.csv (one row per invocation: wall time,
-steps done, final rho, status), each CSV headed by the command, machine, date and commit.
+steps done, final rho, status), each CSV headed by the command, machine, date and commit,
+and resume/: what --resume needs of the run folder (run.json, scene, summary, the checkpoint
+with step 0's positions; the folder itself, under bench/work with the step files, is not
+committed).  A checkout without the run folder remakes it from resume/ and goes on after its
+checkpoint; the step files before that are then missing from the run's ParaView series and
+force statistics (summary.csv is whole).
 """
 
 from __future__ import annotations
@@ -126,6 +131,45 @@ def _bed_die(bed):
         return float(f["bed"].attrs["die_bottom"]), float(f["bed"].attrs["die_height"])
 
 
+# what gran-petsc --resume reads of a run folder; kept under results/ because the folder (in
+# bench/work, with every 5th step file: near 1 GB at 40,000) is not committed and is lost
+# with a checkout, and a 40,000-sphere run takes more hours than one session has
+RESUME_FILES = ("run.json", "scene.toml", "summary.csv", "checkpoint.h5")
+
+
+def keep_resume(run_dir, keep):
+    """Copy run_dir's resume files to keep (replaced whole, so never half old, half new)."""
+    if not (run_dir / "checkpoint.h5").exists():
+        return False
+    tmp = keep.with_name(keep.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    for name in RESUME_FILES:
+        if (run_dir / name).exists():
+            (tmp / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(run_dir / name, tmp / name)
+    step0 = run_dir / "steps" / "step_000000.h5"
+    import h5py
+    with h5py.File(tmp / "checkpoint.h5", "r+") as f:
+        if "particles/x0" not in f and step0.exists():   # a checkpoint of code before x0
+            with h5py.File(step0, "r") as g:
+                f["particles/x0"] = g["particles/x"][...]
+    shutil.rmtree(keep, ignore_errors=True)
+    tmp.rename(keep)
+    return True
+
+
+def restore_resume(keep, run_dir, text):
+    """A run folder lost with its checkout: remake it from the kept files, if they are of
+    this scene (text); --resume then goes on after the kept checkpoint's step."""
+    if (run_dir / "summary.csv").exists() or not (keep / "checkpoint.h5").exists():
+        return False
+    if (keep / "scene.toml").read_text() != text:
+        return False
+    shutil.rmtree(run_dir, ignore_errors=True)
+    shutil.copytree(keep, run_dir)
+    return True
+
+
 def main(argv=None):
     petsc, argv = common.split_petsc_argv(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
@@ -180,6 +224,11 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     scene = wd / "scene.toml"
     text = scene_toml(args.n, args.nu, args.model, args.steps, args.seed, args.every, start)
+    keep = out / "resume"
+    if restore_resume(keep, run_dir, text):
+        scene.write_text(text)
+        print(f"paper_study: {run_dir} remade from {keep} (the step files before it are not "
+              "kept)")
     resume = (run_dir / "summary.csv").exists() and scene.exists() and scene.read_text() == text
     scene.write_text(text)
     (out / "scene.toml").write_text(text)
@@ -206,6 +255,7 @@ def main(argv=None):
             dst.write(live.read_text())
     wall = time.perf_counter() - t0
     rows = common.read_summary(run_dir)
+    keep_resume(run_dir, keep)
     if (run_dir / "summary.csv").exists():
         shutil.copy(run_dir / "summary.csv", out / "summary.csv")
     status = {0: "finished", 124: "budget reached (resume with the same command)",
