@@ -196,25 +196,28 @@ def test_killed_in_the_critical_zone_resumes_in_it(tmp_path):
         [[x[c] for c in COLS] for x in read_summary(tmp_path / "ref")]
 
 
-def test_resume_without_the_step_files_keeps_the_displacement_origin(tmp_path):
+@pytest.mark.parametrize("np_", [1, 2])
+def test_resume_without_the_step_files_keeps_the_displacement_origin(tmp_path, np_):
     """The checkpoint carries step 0's positions: a folder left with run.json, the scene,
     summary.csv and the checkpoint (step files deleted for disk, or remade from
     bench/paper_study.py's resume/) resumes, with the displacements still measured from step
     0, not from the resumed state."""
     (tmp_path / "s.toml").write_text(SCENE)
     ref = tmp_path / "ref"
-    gran("run", tmp_path / "s.toml", "--out", ref, timeout=600)
+    gran("run", tmp_path / "s.toml", "--out", ref, np_=np_, timeout=600)
     out = tmp_path / "part"
-    p = subprocess.run([GRAN, "run", str(tmp_path / "s.toml"), "--out", str(out)],
-                       env=dict(ENV, GRAN_PETSC_FAULT="0,7"), capture_output=True, text=True,
-                       timeout=600)
+    cmd = [GRAN, "run", str(tmp_path / "s.toml"), "--out", str(out)]
+    if np_ > 1:
+        cmd = ["mpirun", "-n", str(np_), *cmd]
+    p = subprocess.run(cmd, env=dict(ENV, GRAN_PETSC_FAULT=f"{np_ - 1},7"),
+                       capture_output=True, text=True, timeout=600)
     assert p.returncode != 0
     with h5py.File(out / "checkpoint.h5", "r") as f:
         assert f.attrs["step"] == 6
     for p in out.iterdir():   # all but what README says a resume needs
         if p.name not in ("run.json", "scene.toml", "summary.csv", "checkpoint.h5"):
             shutil.rmtree(p) if p.is_dir() else p.unlink()
-    gran("run", tmp_path / "s.toml", "--out", out, "--resume", timeout=600)
+    gran("run", tmp_path / "s.toml", "--out", out, "--resume", np_=np_, timeout=600)
     with h5py.File(ref / "steps" / "step_000000.h5", "r") as f:
         x0 = f["particles/x"][...]
     with h5py.File(out / "steps" / "step_000012.h5", "r") as f:
