@@ -29,8 +29,8 @@ fitted (the paper's way) and once with rho_c fixed at the measured jamming point
 script writes bench/results/paper_study/<tag>/: the scene, the full log, summary.csv, the
 postprocess summary.md and its fit tables, and runs.csv (one row per invocation: wall time,
 steps done, final rho, status), each CSV headed by the command, machine, date and commit,
-and resume/: what --resume needs of the run folder (run.json, scene, summary, the checkpoint
-with step 0's positions; the folder itself, under bench/work with the step files, is not
+and resume/: what --resume needs of the run folder (run.json, scene, summary, the checkpoint's
+positions and step 0's; the folder itself, under bench/work with the step files, is not
 committed).  A checkout without the run folder remakes it from resume/ and goes on after its
 checkpoint; the step files before that are then missing from the run's ParaView series and
 force statistics (summary.csv is whole).
@@ -134,25 +134,33 @@ def _bed_die(bed):
 # what gran-petsc --resume reads of a run folder; kept under results/ because the folder (in
 # bench/work, with every 5th step file: near 1 GB at 40,000) is not committed and is lost
 # with a checkout, and a 40,000-sphere run takes more hours than one session has
-RESUME_FILES = ("run.json", "scene.toml", "summary.csv", "checkpoint.h5")
+RESUME_FILES = ("run.json", "scene.toml", "summary.csv")
 
 
 def keep_resume(run_dir, keep):
-    """Copy run_dir's resume files to keep (replaced whole, so never half old, half new)."""
-    if not (run_dir / "checkpoint.h5").exists():
+    """Copy run_dir's resume files to keep (replaced whole, so never half old, half new):
+    the checkpoint without its contact arrays, which --resume does not read (at 40,000
+    spheres 2 of 7 MB), and with step 0's positions from the step file where code before
+    2026-12-16 wrote it without them."""
+    import h5py
+
+    ckpt, step0 = run_dir / "checkpoint.h5", run_dir / "steps" / "step_000000.h5"
+    if not ckpt.exists():
         return False
     tmp = keep.with_name(keep.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
     for name in RESUME_FILES:
         if (run_dir / name).exists():
-            (tmp / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(run_dir / name, tmp / name)
-    step0 = run_dir / "steps" / "step_000000.h5"
-    import h5py
-    with h5py.File(tmp / "checkpoint.h5", "r+") as f:
-        if "particles/x0" not in f and step0.exists():   # a checkpoint of code before x0
-            with h5py.File(step0, "r") as g:
-                f["particles/x0"] = g["particles/x"][...]
+    with h5py.File(ckpt, "r") as f, h5py.File(tmp / "checkpoint.h5", "w") as g:
+        g.attrs.update(f.attrs)
+        g["particles/x"] = f["particles/x"][...]
+        if "particles/x0" in f:
+            g["particles/x0"] = f["particles/x0"][...]
+        elif step0.exists():
+            with h5py.File(step0, "r") as s0:
+                g["particles/x0"] = s0["particles/x"][...]
     shutil.rmtree(keep, ignore_errors=True)
     tmp.rename(keep)
     return True
