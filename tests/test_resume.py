@@ -214,9 +214,12 @@ def test_resume_without_the_step_files_keeps_the_displacement_origin(tmp_path, n
     assert p.returncode != 0
     with h5py.File(out / "checkpoint.h5", "r") as f:
         assert f.attrs["step"] == 6
-    for p in out.iterdir():   # all but what README says a resume needs
-        if p.name not in ("run.json", "scene.toml", "summary.csv", "checkpoint.h5"):
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
+    for entry in out.iterdir():   # all but what README says a resume needs
+        if entry.name not in ("run.json", "scene.toml", "summary.csv", "checkpoint.h5"):
+            if entry.is_dir():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
     gran("run", tmp_path / "s.toml", "--out", out, "--resume", np_=np_, timeout=600)
     with h5py.File(ref / "steps" / "step_000000.h5", "r") as f:
         x0 = f["particles/x"][...]
