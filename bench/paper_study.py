@@ -132,15 +132,15 @@ def _bed_die(bed):
 
 
 # what gran-petsc --resume reads of a run folder; kept under results/ because the folder (in
-# bench/work, with every 5th step file: near 1 GB at 40,000) is not committed and is lost
+# bench/work, with every 5th step file: 124 MB at step 22 at 40,000) is not committed, is lost
 # with a checkout, and a 40,000-sphere run takes more hours than one session has
 RESUME_FILES = ("run.json", "scene.toml", "summary.csv")
 
 
 def keep_resume(run_dir, keep):
     """Copy run_dir's resume files to keep (replaced whole, so never half old, half new):
-    the checkpoint without its contact arrays, which --resume does not read (at 40,000
-    spheres 2 of 7 MB), and with step 0's positions from the step file where code before
+    the checkpoint without its contact arrays, which --resume does not read (40,000
+    spheres, step 22: 1.9 MB kept of 5.0), and with step 0's positions from the step file where code before
     2026-12-16 wrote it without them."""
     import h5py
 
