@@ -139,9 +139,11 @@ RESUME_FILES = ("run.json", "scene.toml", "summary.csv")
 
 def keep_resume(run_dir, keep):
     """Copy run_dir's resume files to keep (replaced whole, so never half old, half new):
-    the checkpoint without its contact arrays, which --resume does not read (40,000
-    spheres, step 22: 1.9 MB kept of 5.0), and with step 0's positions from the step file where code before
-    2026-12-16 wrote it without them."""
+    the checkpoint's attributes, positions and gamma_NL (compressed, lossless: --resume then
+    repeats the uninterrupted run), without the contact arrays that code before 2026-12-17
+    wrote and --resume never read (40,000 spheres, step 22: 1.9 MB kept of 5.0), and with
+    step 0's positions from the step file where code before 2026-12-16 wrote it without
+    them."""
     import h5py
 
     ckpt, step0 = run_dir / "checkpoint.h5", run_dir / "steps" / "step_000000.h5"
@@ -161,6 +163,9 @@ def keep_resume(run_dir, keep):
         elif step0.exists():
             with h5py.File(step0, "r") as s0:
                 g["particles/x0"] = s0["particles/x"][...]
+        for name in ("gamma_nl/i", "gamma_nl/j", "gamma_nl/value"):
+            if name in f:
+                g.create_dataset(name, data=f[name][...], compression="gzip", shuffle=True)
     shutil.rmtree(keep, ignore_errors=True)
     tmp.rename(keep)
     return True

@@ -168,7 +168,12 @@ def run(scene_arg, out, resume=False, overwrite=False):
                 walls, disp, names = make_walls(scene, die)
                 system.set_walls(walls)
             if system.nonlocal_model is not None and attrs.get("nonlocal_active"):
+                from gran_petsc.output import read_warm_start
+
                 system.nonlocal_model.active = True
+                warm = read_warm_start(out)
+                if warm is not None:
+                    system.nonlocal_model.seed(system, *warm)
     writer = ResultWriter(out, system, scene, names, comm, die=die)
     # run.json ends complete, interrupted (Ctrl-C, SIGTERM) or failed, jamming included
     with writer.finishing():

@@ -132,6 +132,16 @@ class NonlocalModel:
         self.version += 1
         self._make_snes(system)
 
+    def seed(self, system, i, j, value):
+        """Start the next rebuild's carry-over from gamma_NL by gid pair (j = -1 - wall), as
+        the checkpoint keeps it: a resumed run starts where the uninterrupted one went on."""
+        pg, wall = system.part.petsc_of_gid, j < 0
+        pa, pb = pg[i[~wall]].astype(np.int64), pg[j[~wall]].astype(np.int64)
+        keys = np.minimum(pa, pb) * system.part.n_total + np.maximum(pa, pb)
+        order = np.argsort(keys)
+        self._keys = (keys[order], pg[i[wall]].astype(np.int64) * 1024 + (-1 - j[wall]))
+        self.gamma_nl, self.gamma_nl_w = value[~wall][order], value[wall]
+
     def snapshot(self):
         """gamma_NL with its contact keys: a retried load step restarts from it (a warm start
         left by a failed attempt can lead the fixed point off the physical branch)."""

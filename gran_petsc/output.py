@@ -7,8 +7,8 @@ Layout (README "Output"):
   results.h5        static data + /steps/<k> -> external link to steps/step_<k>.h5:/
   steps/step_<k>.h5 /particles/x, /walls/{force,point}, /contacts/{i,j,force,overlap,gamma_nl,
                     radius}; attrs step, rho, complete
-  checkpoint.h5     the last converged state (positions, gamma_NL) and step 0's positions
-                    (the displacements' origin), for --resume
+  checkpoint.h5     the last converged state for --resume: positions, step 0's positions
+                    (the displacements' origin) and, nonlocal, gamma_NL of the neighbor list
   jamming.h5        while the punch jams a generated bed: the state before the last punch
                     step or push (punch gap, increment, positions, pushes done, critical
                     zone), so --resume continues an interrupted jamming; removed when the
@@ -343,8 +343,20 @@ class ResultWriter:
         x0 = self.system.part.to_gid_blocks(self.x0)
         self._write_frame(self.out / "checkpoint.h5", {**attrs, **(state or {})},
                           {"particles/x": particles["particles/x"], "particles/x0": x0},
-                          {k: v for k, v in contacts.items()
-                           if k in ("contacts/i", "contacts/j", "contacts/gamma_nl")}, {})
+                          self._warm_start(gnl_pp, gnl_pw), {})
+
+    def _warm_start(self, gnl_pp, gnl_pw):
+        """The checkpoint's gamma_NL: every nonzero entry of the neighbor list (touching or
+        not), keyed by gid pair (j = -1 - wall for a wall), which is what the next step
+        starts from, so a resumed nonlocal run repeats the uninterrupted one exactly."""
+        if gnl_pp is None:
+            return {}
+        c, gid = self.system.contacts, self.system.halo.gid
+        pp = np.flatnonzero(c.owned_a & (gnl_pp != 0))
+        pw = np.flatnonzero(gnl_pw != 0)
+        return {"gamma_nl/i": np.concatenate([gid[c.a[pp]], gid[c.wp[pw]]]).astype(np.int64),
+                "gamma_nl/j": np.concatenate([gid[c.b[pp]], -1 - c.ww[pw]]).astype(np.int64),
+                "gamma_nl/value": np.concatenate([gnl_pp[pp], gnl_pw[pw]])}
 
     def write_jam_state(self, state: dict, X, X_loose):
         """jamming.jam's checkpoint (before a punch step or a push): scalars and the
@@ -488,6 +500,16 @@ def read_checkpoint(out: Path):
     """The last complete state of a run, or None: attrs and positions in bed order."""
     return _read_complete(Path(out) / "checkpoint.h5", ["particles/x"],
                           "start again without --resume")
+
+
+def read_warm_start(out: Path):
+    """The checkpoint's gamma_NL as (i, j, value) by gid pair (see ResultWriter._warm_start),
+    or None: checkpoints before 2026-12-17 kept touching contacts only, under contacts/."""
+    h5py = _h5()
+    with h5py.File(Path(out) / "checkpoint.h5", "r") as f:
+        if "gamma_nl/i" not in f:
+            return None
+        return tuple(f[f"gamma_nl/{k}"][...] for k in ("i", "j", "value"))
 
 
 def read_jam_state(out: Path):

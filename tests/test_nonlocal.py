@@ -682,10 +682,9 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
     assert "resuming" in p.stdout and "gamma_NL held" not in p.stdout
     a, b = read_summary(ref), read_summary(out)
     assert len(a) == len(b) == 3
-    assert abs(int(a[2]["newton_its"]) - int(b[2]["newton_its"])) <= 10
-    for key in ("p_top", "p_bottom", "p_wall", "z_mean"):
-        assert float(b[2][key]) == pytest.approx(float(a[2][key]), rel=1e-8), key
-    assert float(b[2]["residual"]) < 1e-6
+    # and, gamma_NL kept by the checkpoint too, the step is the same to the last digit
+    keys = ("newton_its", "nl_sweeps", "p_top", "p_bottom", "p_wall", "z_mean", "residual")
+    assert [b[2][k] for k in keys] == [a[2][k] for k in keys]
     assert _checkpoint_attrs(out)["fire_nl_hold"] == 5
     # resumed sweeping gamma_NL between solves: a hold halved while it was frozen is not
     # carried over; the step ends at the same equilibrium

@@ -229,3 +229,50 @@ def test_resume_without_the_step_files_keeps_the_displacement_origin(tmp_path, n
     # and the resumed steps are the uninterrupted run's
     a, b = read_summary(ref), read_summary(out)
     assert [[r[c] for c in COLS] for r in a] == [[r[c] for c in COLS] for r in b]
+
+
+def test_nonlocal_resume_repeats_the_uninterrupted_run(tmp_path):
+    """The checkpoint keeps gamma_NL of the whole neighbor list (touching or not), the state
+    each load step starts its fixed point from: a nonlocal run stopped after step 2 and
+    resumed on 2 ranks writes the uninterrupted run's steps to the last digit (cold-started,
+    as before 2026-12-17, step 3's force residual differed in the 7th digit)."""
+    (tmp_path / "s.toml").write_text(bed500_scene(0.74, 4, '[model]\ncontact = "nonlocal"\n'))
+    ref = tmp_path / "ref"
+    gran("run", tmp_path / "s.toml", "--out", ref, np_=2, timeout=600)
+    out = tmp_path / "part"
+    p = subprocess.run(["mpirun", "-n", "2", GRAN, "run", tmp_path / "s.toml", "--out", out],
+                       env=dict(ENV, GRAN_PETSC_FAULT="1,3"), capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode != 0 and "injected fault" in p.stderr
+    with h5py.File(out / "checkpoint.h5", "r") as f:
+        assert f.attrs["step"] == 2
+        i, j, g = (f[f"gamma_nl/{k}"][...] for k in ("i", "j", "value"))
+    assert len(i) > 0 and (j < 0).any() and (g != 0).all()
+    # bench/paper_study.py keeps the resume files in the repository and remakes a lost
+    # folder from them: that path repeats the run too
+    study = _paper_study()
+    remade = tmp_path / "remade"
+    assert study.keep_resume(out, tmp_path / "kept")
+    assert study.restore_resume(tmp_path / "kept", remade, (out / "scene.toml").read_text())
+    cols = COLS + ["nl_sweeps", "gamma_nl_max"]
+    a = read_summary(ref)
+    assert len(a) == 5
+    for folder in (out, remade):
+        gran("run", tmp_path / "s.toml", "--out", folder, "--resume", np_=2, timeout=600)
+        b = read_summary(folder)
+        assert [[r[c] for c in cols] for r in a] == [[r[c] for c in cols] for r in b]
+        with h5py.File(ref / "steps" / "step_000004.h5", "r") as f, \
+                h5py.File(folder / "steps" / "step_000004.h5", "r") as h:
+            for name in ("particles/x", "contacts/gamma_nl", "contacts/force"):
+                assert (f[name][...] == h[name][...]).all(), (folder.name, name)
+
+
+def _paper_study():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "paper_study.py"
+    spec = importlib.util.spec_from_file_location("paper_study", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
