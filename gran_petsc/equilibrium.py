@@ -511,8 +511,8 @@ class Fire:
     stiffnesses (at least the force-weighted mean one), at every iteration; this is FIRE
     preconditioned by diag K, so a soft region relaxes at the pace of a stiff one instead of
     the time step of the stiffest contact setting the pace for all (near jamming the
-    stiffnesses span decades).  dt starts at 0.2 and is at most 1 (M^-1 K has eigenvalues of
-    order 1).  "unit": unit masses, dt0 = 0.2/sqrt(k_max), at most 10 dt0.  No particle
+    stiffnesses span decades).  dt starts at 0.2 and is at most -gran_fire_dt_max, 1 (M^-1 K
+    has eigenvalues of order 1, at most 2).  "unit": unit masses, dt0 = 0.2/sqrt(k_max), at most 10 dt0.  No particle
     moves more than 0.02 mean radii per iteration.  Every -gran_fire_restart iterations FIRE
     starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is re-solved every
     -gran_fire_nl_every iterations and held in between (the hold halves when the coupled
@@ -530,6 +530,7 @@ class Fire:
         self.eq = eq
         self.mass = gopt.get_str("gran_fire_mass")
         self.restart = gopt.get_int("gran_fire_restart")
+        self.dt_max = gopt.get_real("gran_fire_dt_max")
         self.nl_every = self.lag_start = gopt.get_int("gran_fire_nl_every")
         self.hold_reset = gopt.get_str("gran_fire_nl_hold_start") == "reset"
         held = gopt.get_str("gran_fire_nl_held")
@@ -570,7 +571,7 @@ class Fire:
         if self.mass == "stiffness":
             ksum, kcnt = part.sum_array(self._kbar_terms(ev))
             kbar = ksum / kcnt if kcnt > 0 else 1.0
-            dt0, dt_max = 0.2, 1.0
+            dt0, dt_max = 0.2, self.dt_max
         else:
             m = 1.0
             s = ev.state

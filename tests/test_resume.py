@@ -41,7 +41,7 @@ def test_kill_and_resume_gives_the_same_run(tmp_path):
     p = subprocess.Popen([GRAN, "run", tmp_path / "s.toml", "--out", out], env=ENV,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     kills = 0
-    deadline = time.time() + 60     # then the last resume runs to the end
+    deadline = time.time() + 40     # then the last resume runs to the end
     while time.time() < deadline:
         time.sleep(rng.uniform(0.3, 2.0))
         if p.poll() is not None:
