@@ -512,9 +512,9 @@ class Fire:
     preconditioned by diag K, so a soft region relaxes at the pace of a stiff one instead of
     the time step of the stiffest contact setting the pace for all (near jamming the
     stiffnesses span decades).  dt starts at 0.2 and is at most -gran_fire_dt_max, 1 (M^-1 K
-    has eigenvalues of order 1, at most 2).  "unit": unit masses, dt0 = 0.2/sqrt(k_max), at most 10 dt0.  No particle
-    moves more than 0.02 mean radii per iteration.  Every -gran_fire_restart iterations FIRE
-    starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is re-solved every
+    has eigenvalues of order 1, at most 2).  "unit": unit masses, dt0 = 0.2/sqrt(k_max), at
+    most 10 dt0.  No particle moves more than 0.02 mean radii per iteration.  Every
+    -gran_fire_restart iterations FIRE starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is re-solved every
     -gran_fire_nl_every iterations and held in between (the hold halves when the coupled
     residual grows: HoldWatch; the next solve starts at it, -gran_fire_nl_hold_start), or
     swept once per iteration in between (-gran_fire_nl_held sweep), or solved at every
