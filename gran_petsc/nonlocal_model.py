@@ -79,8 +79,7 @@ class NonlocalModel:
     def rebuild(self, system):
         c, halo, part = system.contacts, system.halo, system.part
         pa, pb = halo.petsc[c.a], halo.petsc[c.b]
-        n = part.n_total
-        keys = pa * n + pb
+        keys = _pair_keys(pa, pb, part.n_total)
         self.m, self.k = c.m, len(c.wp)
         self._st = None
         self.own_pp = np.flatnonzero(c.owned_a)
@@ -121,14 +120,14 @@ class NonlocalModel:
             gnl[hit] = old_g[i[hit]]
         gw = np.zeros(self.k)
         if self._keys is not None and len(self._keys[1]):
-            wkeys = halo.petsc[c.wp] * 1024 + c.ww
+            wkeys = _wall_keys(halo.petsc[c.wp], c.ww)
             old_w, old_gw = self._keys[1], self.gamma_nl_w
             order = np.argsort(old_w)
             i = np.minimum(np.searchsorted(old_w[order], wkeys), len(old_w) - 1)
             hit = old_w[order][i] == wkeys
             gw[hit] = old_gw[order][i[hit]]
         self.gamma_nl, self.gamma_nl_w = gnl, gw
-        self._keys = (keys, halo.petsc[c.wp] * 1024 + c.ww)
+        self._keys = (keys, _wall_keys(halo.petsc[c.wp], c.ww))
         self.version += 1
         self._make_snes(system)
 
@@ -136,10 +135,10 @@ class NonlocalModel:
         """Start the next rebuild's carry-over from gamma_NL by gid pair (j = -1 - wall), as
         the checkpoint keeps it: a resumed run starts where the uninterrupted one went on."""
         pg, wall = system.part.petsc_of_gid, j < 0
-        pa, pb = pg[i[~wall]].astype(np.int64), pg[j[~wall]].astype(np.int64)
-        keys = np.minimum(pa, pb) * system.part.n_total + np.maximum(pa, pb)
+        pa, pb = pg[i[~wall]], pg[j[~wall]]
+        keys = _pair_keys(np.minimum(pa, pb), np.maximum(pa, pb), system.part.n_total)
         order = np.argsort(keys)
-        self._keys = (keys[order], pg[i[wall]].astype(np.int64) * 1024 + (-1 - j[wall]))
+        self._keys = (keys[order], _wall_keys(pg[i[wall]], -1 - j[wall]))
         self.gamma_nl, self.gamma_nl_w = value[~wall][order], value[wall]
 
     def snapshot(self):
@@ -405,6 +404,16 @@ class NonlocalModel:
         for o in (self._snes, self._sf, self._g, self._f):
             if o is not None:
                 o.destroy()
+
+
+def _pair_keys(pa, pb, n):
+    """A contact's key from its PETSc endpoints pa < pb: sorted as the neighbor list is."""
+    return pa.astype(np.int64) * n + pb
+
+
+def _wall_keys(p, w):
+    """A wall contact's key from its particle's PETSc index and the wall's index."""
+    return p.astype(np.int64) * 1024 + w
 
 
 def attach(system, scene):
