@@ -103,7 +103,7 @@ class Cascade:
             finally:
                 nl.active = True
             mode = "coupled"
-        self.system.nl_frozen = mode == "frozen"
+        self.system.nl_frozen = "frozen" if mode == "frozen" else False
         # -gran_polish_max_it > 0 (Hertz, nonlocal coupled): FIRE to -gran_fallback_ftol, the
         # method polishes with that budget; otherwise (coupled, outer) FIRE converges all the
         # way and the method only checks
@@ -186,9 +186,10 @@ class Cascade:
     @property
     def nl_held_code(self):
         """What that FIRE does with gamma_NL between its solves (-gran_fire_nl_held), as the
-        checkpoint records it: 0 frozen, 1 sweep, 2 angles; or None."""
+        checkpoint records it: its index in gopt.HELD_MODES (0 frozen, 1 sweep, 2 angles);
+        or None."""
         fire = self._fire_solver
-        return {True: 0, "sweep": 1, "angles": 2}[fire.nl_held] if fire is not None else None
+        return gopt.HELD_MODES.index(fire.nl_held) if fire is not None else None
 
     @property
     def _fire_solver(self):

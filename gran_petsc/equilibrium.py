@@ -248,7 +248,7 @@ class Equilibrium:
             if ev.residual < self.ftol or (ev.valid and ev.f_mean < self.f_unloaded):
                 reason = res.reason if res else "CONVERGED_FORCE_BALANCE"
                 return SolveResult(True, reason, its, lin, ev.residual)
-            sysm.nl_frozen = True
+            sysm.nl_frozen = "frozen"
             try:
                 res = self._solve_once()
             finally:
@@ -336,10 +336,10 @@ class LevenbergMarquardt:
                 W.axpy(1.0, s)
                 if sysm.displacement_since_build() > 0.25 * sysm.margin:
                     break
-                ev = sysm.evaluate(W, frozen=True)
+                ev = sysm.evaluate(W, frozen="frozen")
                 if not (ev.valid and ev.finite):
                     break
-                U_w = sysm.energy(W, frozen=True)
+                U_w = sysm.energy(W, frozen="frozen")
                 if U_w >= U_t:
                     break
                 W.copy(Xt)
@@ -383,7 +383,7 @@ class LevenbergMarquardt:
                     return r == 1, STOP_REASON[r], it, lin
                 ev = sysm.evaluate(X)
                 g.setArray(ev.grad.ravel())
-                U = sysm.energy(X, frozen=True)
+                U = sysm.energy(X, frozen="frozen")
                 K = sysm.assemble(X, eq.shift)
                 K.getDiagonal(D)
                 d = np.abs(D.getArray())
@@ -427,9 +427,9 @@ class LevenbergMarquardt:
                                      if evt.valid and evt.finite and pred_r > 0 else -1.0)
                             accept = ratio > 1e-4
                         else:
-                            evt = sysm.evaluate(Xt, frozen=True)
+                            evt = sysm.evaluate(Xt, frozen="frozen")
                         if not residual_merit and evt.valid and evt.finite and pred < 0:
-                            dU = sysm.energy(Xt, frozen=True) - U
+                            dU = sysm.energy(Xt, frozen="frozen") - U
                             ratio = dU / pred
                             if -pred < 1e-11 * U:
                                 # energy change near the round-off of U (overlap precision
@@ -443,7 +443,7 @@ class LevenbergMarquardt:
                                         f"{ratio if ok_lin else float('nan'):.3f} accept {accept}")
                     if accept:
                         if ratio > 1.25 and not clipped and not residual_merit:
-                            self._extend(Xt, s, sysm.energy(Xt, frozen=True))
+                            self._extend(Xt, s, sysm.energy(Xt, frozen="frozen"))
                         Xt.copy(X)
                         if sysm.displacement_since_build() > 0.25 * sysm.margin:
                             sysm.rebuild()   # keep the Verlet list valid as particles move
@@ -514,13 +514,14 @@ class Fire:
     stiffnesses span decades).  dt starts at 0.2 and is at most -gran_fire_dt_max, 1 (M^-1 K
     has eigenvalues of order 1, at most 2).  "unit": unit masses, dt0 = 0.2/sqrt(k_max), at
     most 10 dt0.  No particle moves more than 0.02 mean radii per iteration.  Every
-    -gran_fire_restart iterations FIRE starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is re-solved every
-    -gran_fire_nl_every iterations and held in between (the hold halves when the coupled
-    residual grows: HoldWatch; the next solve starts at it, -gran_fire_nl_hold_start), or
-    swept once per iteration in between (-gran_fire_nl_held sweep), or solved at every
-    iteration with the angles (the sweep matrix) held in between (-gran_fire_nl_held
-    angles); each solve stops at max(TOL2, -gran_fire_nl_rtol x the coupled residual) mean
-    radii; convergence is accepted only with gamma_NL solved to TOL2 at the final x.
+    -gran_fire_restart iterations FIRE starts again from rest.  Nonlocal, on the coupled
+    forces: gamma_NL is re-solved every -gran_fire_nl_every iterations and held in between
+    (the hold halves when the coupled residual grows: HoldWatch; the next solve starts at it,
+    -gran_fire_nl_hold_start), or swept once per iteration in between (-gran_fire_nl_held
+    sweep), or solved at every iteration with the angles (the sweep matrix) held in between
+    (-gran_fire_nl_held angles); each solve stops at max(TOL2, -gran_fire_nl_rtol x the
+    coupled residual) mean radii; convergence is accepted only with gamma_NL solved to TOL2
+    at the final x.
     """
 
     N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
@@ -533,8 +534,7 @@ class Fire:
         self.dt_max = gopt.get_real("gran_fire_dt_max")
         self.nl_every = self.lag_start = gopt.get_int("gran_fire_nl_every")
         self.hold_reset = gopt.get_str("gran_fire_nl_hold_start") == "reset"
-        held = gopt.get_str("gran_fire_nl_held")
-        self.nl_held = True if held == "frozen" else held
+        self.nl_held = gopt.get_str("gran_fire_nl_held")   # one of gopt.HELD_MODES
         self.nl_rtol = gopt.get_real("gran_fire_nl_rtol")
         self.log_stages = gopt.get_bool("gran_log_stages")
 

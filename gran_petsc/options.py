@@ -117,6 +117,8 @@ GRAN_OPTIONS = {
 
 # Allowed values: ("int"|"real", lowest, lowest is exclusive) or a tuple of choices.
 POSITIVE, NONNEG = (0, True), (0, False)
+# gamma_NL held between the coupled FIRE's solves; the checkpoint records the index
+HELD_MODES = ("frozen", "sweep", "angles")
 CHECKS = {
     "gran_method": METHODS,
     "gran_ftol": ("real", *POSITIVE), "gran_max_it": ("int", 1, False),
@@ -129,7 +131,7 @@ CHECKS = {
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
     "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),
     "gran_fire_dt_max": ("real", *POSITIVE),
-    "gran_fire_nl_held": ("frozen", "sweep", "angles"),
+    "gran_fire_nl_held": HELD_MODES,
     "gran_fire_nl_hold_start": ("carried", "reset"), "gran_fire_nl_rtol": ("real", *NONNEG),
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),
     "gran_shift": ("real", *NONNEG), "gran_stiffness": ("exact", "spd", "auto"),

@@ -75,7 +75,9 @@ class ParticleSystem:
         self.X = part.create_vec()
         self.X.setArray(bed.x[part.owned_gid].ravel())
         self.nonlocal_model = None   # set by the nonlocal formulation
-        self.nl_frozen = False       # evaluate with gamma_NL held (inner x-problems)
+        # False (gamma_NL solved at each x) or one of gopt.HELD_MODES (inner x-problems, the
+        # coupled FIRE's held iterations)
+        self.nl_frozen = False
         self.halo = self.contacts = self._K = None
         self._cache = []
 
@@ -126,13 +128,13 @@ class ParticleSystem:
     # evaluation -------------------------------------------------------------------------
     def evaluate(self, X=None, frozen=None) -> Evaluation:
         """Contact state at X.  With the nonlocal model, gamma_NL is solved at X (warm
-        start), or with frozen=True kept at its last solved value (the paper's Algorithm 1
+        start), or with frozen="frozen" kept at its last solved value (the paper's Algorithm 1
         freezes it during an x-step), or with frozen="sweep" swept once from it, or with
         frozen="angles" solved at the last solve's angles (the coupled FIRE's held
         iterations, -gran_fire_nl_held)."""
         X = self.X if X is None else X
         frozen = self.nl_frozen if frozen is None else frozen
-        frozen = frozen if frozen in ("sweep", "angles") else bool(frozen)
+        assert frozen is False or frozen in gopt.HELD_MODES, frozen
         x = self.halo.gather(X)
         nl = self.nonlocal_model
         tag = (frozen, nl.version) if nl is not None and nl.active else None
@@ -151,14 +153,14 @@ class ParticleSystem:
             from gran_petsc.nonlocal_model import NonlocalFold
 
             try:
-                gnl, gnl_w = ((nl.gamma_nl, nl.gamma_nl_w) if frozen is True
+                gnl, gnl_w = ((nl.gamma_nl, nl.gamma_nl_w) if frozen == "frozen"
                               else nl.sweep(self, x, geom) if frozen == "sweep"
                               else nl.solve(self, x, geom, frozen == "angles"))
             except NonlocalFold:
                 fold = True
                 gnl, gnl_w = nl.gamma_nl, nl.gamma_nl_w
             state = c.forces(*geom, gnl, gnl_w)
-            if frozen is not True and not fold:
+            if frozen != "frozen" and not fold:
                 tag = (frozen, nl.version)   # what a second call at this x looks up
         else:
             state = c.forces(*geom)
