@@ -119,20 +119,25 @@ class Equilibrium:
         return e if ev.finite and ev.valid else np.inf
 
     def _reason(self, it):
+        return self._check(it)[0]
+
+    def _check(self, it):
+        """(1 converged, 0 go on, -1 not finite, -2 out of iterations; the force residual)
+        at the solver's current solution."""
         ev = self.system.evaluate(self.solver.getSolution())
-        res = self.last_residual = ev.residual
+        res = ev.residual
         if self.monitor:
             lam = getattr(self.solver, "lam", None)
             log(f"    it {it:3d}  force residual {res:.3e}  "
                             f"mean force {ev.f_mean:.3e} N  max net force {ev.g_max:.3e} N"
                             + (f"  lambda {lam:.1e}" if lam is not None else ""))
         if not np.isfinite(res):
-            return -1
+            return -1, res
         if res < self.ftol or (ev.valid and ev.f_mean < self.f_unloaded):
-            return 1
+            return 1, res
         if it >= self.max_it:
-            return -2
-        return 0
+            return -2, res
+        return 0, res
 
     def _snes_test(self, snes, it, _norms):
         r = self._reason(it)
@@ -588,24 +593,25 @@ class Fire:
         # far from the balance gamma_NL need not be solved to TOL2 (-gran_fire_nl_rtol):
         # a factor on TOL2 per unit of coupled residual
         rtol = self.nl_rtol * sysm.r_mean / nlm.tol if coupled else 0.0
+        res = ev.residual
         try:
             it = 0
             while True:
                 if held:
                     sysm.nl_frozen = self.nl_held if it % lag else False
                 if rtol and it:
-                    nlm.loose = max(1.0, rtol * eq.last_residual)
-                r = eq._reason(it)
+                    nlm.loose = max(1.0, rtol * res)   # the last iteration's residual
+                r, res = eq._check(it)
                 if r == 1 and (sysm.nl_frozen or (rtol and nlm.loose > 1.0)):
                     # the balance counts with gamma_NL solved at x, to TOL2
                     sysm.nl_frozen = False
                     if rtol:
                         nlm.tighten()
-                    r = eq._reason(it)
+                    r, res = eq._check(it)
                 if r != 0:
                     return r == 1, STOP_REASON[r], it, 0
                 if lag > 1 and not sysm.nl_frozen:
-                    why = watch.update(it, eq.last_residual)
+                    why = watch.update(it, res)
                     if why:
                         lag //= 2
                         if self.log_stages:
