@@ -118,9 +118,10 @@ def _start_bed(src, dest, n):
             if n is not None and len(f["bed/r"]) != n:
                 raise SystemExit(f"--start-from {src}: its bed has {len(f['bed/r'])} spheres, "
                                  f"not --n {n}")
+            die = _die_attrs(f)
         dest.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(path, dest)
-        return (dest.name, *_bed_die(dest))
+        return (dest.name, *die)
     return jammed_bed(WD / src / "run" / "results.h5", dest, n, f"--start-from {src}")
 
 
@@ -128,7 +129,11 @@ def _bed_die(bed):
     """(bottom, gap) of a bed file written by jammed_bed."""
     import h5py
     with h5py.File(bed, "r") as f:
-        return float(f["bed"].attrs["die_bottom"]), float(f["bed"].attrs["die_height"])
+        return _die_attrs(f)
+
+
+def _die_attrs(f):
+    return float(f["bed"].attrs["die_bottom"]), float(f["bed"].attrs["die_height"])
 
 
 # what gran-petsc --resume reads of a run folder; kept under results/ because the folder (in
