@@ -177,11 +177,9 @@ class Cascade:
 
     @nl_hold.setter
     def nl_hold(self, hold):
-        """(-gran_fire_nl_hold_start reset: every solve starts at -gran_fire_nl_every, so a
-        checkpoint's hold is not taken up.)"""
         fire = self._fire_solver
-        if fire is not None and not fire.hold_reset:
-            fire.lag_start = int(hold)
+        if fire is not None:
+            fire.take_hold(hold)
 
     @property
     def nl_held_code(self):

@@ -679,7 +679,12 @@ class Fire:
                 # back for each step, the hold halved again after 7,000-17,500 iterations);
                 # reset where a solve costs many held iterations (40,000 spheres, step 45:
                 # 1,155 s carried at 1, 291 s from 10, halved to 5 at iteration 6,000)
-                self.lag_start = self.nl_every if self.hold_reset else lag
+                self.take_hold(lag)
+
+    def take_hold(self, hold):
+        """The hold the next solve starts at: the last one's (or a checkpoint's), unless
+        -gran_fire_nl_hold_start reset starts every solve at -gran_fire_nl_every."""
+        self.lag_start = self.nl_every if self.hold_reset else int(hold)
 
 
 class Lbfgs:
