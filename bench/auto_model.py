@@ -15,6 +15,12 @@ the nonlocal law (exit 3); steps up to there are compared.
 
 Outputs in bench/results/auto_model/: steps.csv (every step of every run), summary.csv
 (thresholds and times), compare_nu<nu>.png.
+
+    .venv/bin/python bench/auto_model.py --summaries HERTZ_DIR NONLOCAL_DIR --label L
+
+compares two runs already made (folders holding summary.csv, e.g. the paper study's runs from
+one jammed state) step by step the same way, without running anything: L_steps.csv,
+L_summary.csv and L.png in bench/results/auto_model/.
 """
 
 from __future__ import annotations
@@ -74,6 +80,78 @@ def run_model(model, nu, final, steps, args):
     return res, rows, switched
 
 
+def model_gap(H, NL, out):
+    """Per common step |NL - H| / NL of p_top, p_wall, z_mean; the crossings and maxima go
+    into out.  Returns (rho, {key: relative differences})."""
+    n = min(len(H), len(NL))
+    rho = np.array([H[k]["rho"] for k in range(n)])
+    diffs = {}
+    for key in ("p_top", "p_wall", "z_mean"):
+        d = np.array([abs(NL[k][key] - H[k][key]) / abs(NL[k][key]) for k in range(n)])
+        diffs[key] = d
+        for thr in (0.01, 0.05):
+            f, p = crossing(rho, d, thr)
+            out[f"rho_{key}_{int(thr * 100)}pct_first"] = f
+            out[f"rho_{key}_{int(thr * 100)}pct_persistent"] = p
+        out[f"max_reldiff_{key}"] = float(d.max()) if n else float("nan")
+    return rho, diffs
+
+
+def from_summaries(hertz_dir, nonlocal_dir, label, cmd):
+    """The comparison of two finished (or partial) runs from their summary.csv files."""
+    runs = {}
+    for model, d in (("hertz", hertz_dir), ("nonlocal", nonlocal_dir)):
+        rows = common.read_summary(d)
+        if not rows:
+            raise SystemExit(f"auto_model: no summary.csv in {d}")
+        runs[model] = rows
+    H, NL = runs["hertz"], runs["nonlocal"]
+    n = min(len(H), len(NL))
+    # one load path: the same rho at every common step, or the comparison means nothing
+    if any(abs(H[k]["rho"] - NL[k]["rho"]) > 1e-9 for k in range(n)):
+        raise SystemExit("auto_model: the two runs do not share their load steps (rho differs)")
+    out = {"label": label, "hertz": str(hertz_dir), "nonlocal": str(nonlocal_dir),
+           "common_steps": n, "last_rho": float(H[n - 1]["rho"]) if n else float("nan")}
+    rho, diffs = model_gap(H, NL, out)
+    for model, rows in runs.items():
+        out[f"{model}_steps_done"] = len(rows) - 1
+        out[f"{model}_seconds_common"] = sum(r["seconds"] for r in rows[:n])
+    steps = [{"step": int(H[k]["step"]), "rho": rho[k],
+              **{f"{m}_{key}": runs[m][k][key] for m in runs for key in diffs},
+              **{f"reldiff_{key}": diffs[key][k] for key in diffs}} for k in range(n)]
+    OUT.mkdir(parents=True, exist_ok=True)
+    common.write_csv(OUT / f"{label}_steps.csv", steps, command=cmd)
+    common.write_csv(OUT / f"{label}_summary.csv", [out], command=cmd,
+                     extra={"note": "relative differences are |nonlocal - hertz| / nonlocal "
+                            "per load step; z_mean is the bulk Z of summary.csv"})
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 3, figsize=(14, 4))
+    for model, st in (("hertz", "-"), ("nonlocal", "--")):
+        rows = runs[model]
+        axs[0].plot([r["rho"] for r in rows], [r["p_top"] for r in rows], st, label=model)
+        axs[1].plot([r["rho"] for r in rows], [r["z_mean"] for r in rows], st, label=model)
+    for key in diffs:
+        axs[2].semilogy(rho, np.maximum(diffs[key], 1e-6), label=key)
+    for thr in (0.01, 0.05):
+        axs[2].axhline(thr, color="k", lw=0.7, ls=":")
+    axs[0].set_ylabel("p_top (MPa)")
+    axs[1].set_ylabel("Z (bulk)")
+    axs[2].set_ylabel("|nonlocal - hertz| / nonlocal")
+    for a in axs:
+        a.set_xlabel("rho")
+        a.legend(fontsize=7)
+        a.grid(True, alpha=0.3)
+    fig.suptitle(f"{label}: hertz vs nonlocal, {n} common steps")
+    fig.tight_layout()
+    fig.savefig(OUT / f"{label}.png", dpi=120)
+    plt.close(fig)
+    print(f"[auto] {label}: {n} common steps to rho {out['last_rho']:.4f}; wrote "
+          f"{OUT / label}_{{steps,summary}}.csv, {label}.png")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true")
@@ -84,7 +162,17 @@ def main():
     ap.add_argument("--timeout", type=int, default=1500)
     ap.add_argument("--merge", action="store_true",
                     help="keep the rows of other nu already in steps.csv / summary.csv")
+    ap.add_argument("--summaries", nargs=2, metavar=("HERTZ_DIR", "NONLOCAL_DIR"),
+                    help="compare two runs already made (folders with summary.csv); runs "
+                    "nothing")
+    ap.add_argument("--label", help="with --summaries: the output files' name")
     args = ap.parse_args()
+    if args.summaries:
+        if not args.label:
+            ap.error("--summaries needs --label")
+        from_summaries(*args.summaries, args.label,
+                       " ".join(shlex.quote(a) for a in [common.PY] + sys.argv))
+        return
     nus = [float(v) for v in (args.nus or ("0.35" if args.quick else "0.35,0.45")).split(",")]
     final = args.final or (0.80 if args.quick else 0.95)
     steps = args.steps or int(round((final - 0.62) / 0.01))
@@ -112,19 +200,9 @@ def main():
             print(f"[auto] nu {nu} {model}: rc {res['rc']} {len(rows)} steps "
                   f"{sum(r['seconds'] for r in rows):.1f} s {sw}", flush=True)
         H, NL, A = (runs[m][1] for m in ("hertz", "nonlocal", "auto"))
-        n = min(len(H), len(NL))
-        rho = np.array([H[k]["rho"] for k in range(n)])
         out = {"nu": nu, "final_density": final, "steps": steps, "d_rho": (final - 0.62) / steps}
-        diffs = {}
-        for key in ("p_top", "p_wall", "z_mean"):
-            d = np.array([abs(NL[k][key] - H[k][key]) / abs(NL[k][key]) for k in range(n)])
-            diffs[key] = d
-            for thr in (0.01, 0.05):
-                f, p = crossing(rho, d, thr)
-                out[f"rho_{key}_{int(thr * 100)}pct_first"] = f
-                out[f"rho_{key}_{int(thr * 100)}pct_persistent"] = p
-            out[f"max_reldiff_{key}"] = float(d.max()) if n else float("nan")
-        for k in range(n):
+        rho, diffs = model_gap(H, NL, out)
+        for k in range(len(rho)):
             for key in diffs:
                 step_rows.append({"nu": nu, "run": "reldiff nonlocal-hertz", "step": k,
                                   "rho": rho[k], key: diffs[key][k]})
