@@ -49,6 +49,8 @@ class Cascade:
         -gran_fallback_max_it)."""
         t, its = time.perf_counter(), 0
         retry = not solver.rebuilds_itself
+        fire = solver.fire
+        counts0 = fire.counts.copy() if fire is not None else None
         for _ in range(self.max_rebuilds):
             res = (solve or solver.solve)()
             its += res.iterations
@@ -56,8 +58,12 @@ class Cascade:
                     or self.system.displacement_since_build() < 0.25 * self.system.margin):
                 break
             self.system.rebuild()
+        extra = ""
+        if fire is not None:
+            c = fire.counts - counts0
+            extra = f" (clipped {c[0]}, downhill {c[1]}, rebuilds {c[2]})"
         self.stages.append((solver.label, solver.ftol, its, time.perf_counter() - t,
-                            res.converged))
+                            res.converged, extra))
         res.iterations = its
         return res
 
@@ -66,8 +72,8 @@ class Cascade:
         res = self._solve()
         if self.log_stages:
             log("  stages: " + "; ".join(
-                f"{m} to {f:g}: {n} its {s:.1f} s{'' if ok else ' (not converged)'}"
-                for m, f, n, s, ok in self.stages))
+                f"{m} to {f:g}: {n} its {s:.1f} s{extra}{'' if ok else ' (not converged)'}"
+                for m, f, n, s, ok, extra in self.stages))
         return res
 
     def _solve(self, start_only=False) -> SolveResult:

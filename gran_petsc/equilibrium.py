@@ -542,6 +542,9 @@ class Fire:
         self.nl_held = gopt.get_str("gran_fire_nl_held")   # one of gopt.HELD_MODES
         self.nl_rtol = gopt.get_real("gran_fire_nl_rtol")
         self.log_stages = gopt.get_bool("gran_log_stages")
+        # since creation: iterations whose step the global dmax clip shortened, downhill
+        # stops (P <= 0: v zeroed, dt cut), list rebuilds (the stage log reports them)
+        self.counts = np.zeros(3, int)
 
     def getSolution(self):
         return self.eq.system.X
@@ -646,6 +649,7 @@ class Fire:
                     alpha = self.ALPHA0
                     x -= 0.5 * dt * v.ravel()     # half step back (FIRE 2.0)
                     v[:] = 0.0
+                    self.counts[1] += 1
                 v += dt * a
                 step = dt * v
                 # the list holds while nothing moved more than margin/2 (neighbors.py): rebuild
@@ -664,10 +668,12 @@ class Fire:
                 big, moved = part.max_array([big, moved])
                 if big > dmax:
                     step *= dmax / big
+                    self.counts[0] += 1
                 x += step.ravel()
                 del x, xo
                 if moved > 0.5 * sysm.margin:
                     sysm.rebuild()
+                    self.counts[2] += 1
                 it += 1
         finally:
             if rtol:

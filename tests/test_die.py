@@ -5,6 +5,7 @@ The bed is a Hertz equilibrium at rho = 0.72 (well past jamming), compressed in 
 that need no rearrangement: near jamming, equilibria are not unique and rounding differences
 between rank counts may pick different ones (bench/ compares statistics there instead)."""
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -201,3 +202,24 @@ def test_jamming_stops_creeping_at_the_critical_point(tmp_path):
     rho_a, rho_b = (float(jam[i].split()[3]) for i in (k, k + 1))
     v_over_a = 64 * 4 / 3 * 0.1**3 / 0.3462**2          # JAM_SCENE: 64 spheres, R 0.1
     assert v_over_a / rho_a - v_over_a / rho_b == pytest.approx(0.25 * 0.1, rel=0.05)
+
+
+def test_verlet_skin_changes_the_cost_not_the_equilibrium(tmp_path):
+    """The candidate list holds every pair within reach either way, so a wider skin only
+    trades list rebuilds for candidates: the same FIRE path (iterations, pressures, positions)
+    with fewer rebuilds (the stage log counts them).  Near jamming, where FIRE rebuilds most."""
+    from conftest import bed500_scene
+
+    res = {}
+    for skin in ("0.2", "0.4"):
+        (tmp_path / skin).mkdir()
+        out, p = run_scene(tmp_path / skin, bed500_scene(0.66, 6),
+                           extra=("-gran_skin", skin, "-gran_log_stages"))
+        rebuilds = sum(int(m) for m in re.findall(r"rebuilds (\d+)", p.stdout))
+        res[skin] = read_summary(out), read_step(out, 6)["particles/x"], rebuilds
+    (rows_a, x_a, reb_a), (rows_b, x_b, reb_b) = res["0.2"], res["0.4"]
+    assert [r["newton_its"] for r in rows_a] == [r["newton_its"] for r in rows_b]
+    for a, b in zip(rows_a, rows_b):
+        assert float(a["p_top"]) == pytest.approx(float(b["p_top"]), rel=1e-9)
+    assert np.allclose(x_a, x_b, rtol=0, atol=1e-12)
+    assert 0 < reb_b < 0.7 * reb_a
