@@ -537,6 +537,7 @@ class Fire:
         self.mass = gopt.get_str("gran_fire_mass")
         self.restart = gopt.get_int("gran_fire_restart")
         self.dt_max = gopt.get_real("gran_fire_dt_max")
+        self.clip_particle = gopt.get_str("gran_fire_clip") == "particle"
         self.nl_every = self.lag_start = gopt.get_int("gran_fire_nl_every")
         self.hold_reset = gopt.get_str("gran_fire_nl_hold_start") == "reset"
         self.nl_held = gopt.get_str("gran_fire_nl_held")   # one of gopt.HELD_MODES
@@ -658,16 +659,27 @@ class Fire:
                 # displacements before and after the latter bounds it, and one reduction serves
                 # the clip and the bound (the former test, displacement before the step + 2 dmax,
                 # rebuilt a 40,000 bed at rho 0.68 194 times in 2,000 iterations, this one 131)
-                big = np.abs(step).max(initial=0.0)
                 nl = sysm.contacts.nl
                 xo = x.reshape(-1, 3)
+                if self.clip_particle:
+                    # only the particles that would move too far: one fast particle in a
+                    # rearrangement does not slow the whole bed (a 40,000 bed at rho 0.78:
+                    # 23 % of the iterations clipped globally)
+                    rowmax = np.abs(step).max(axis=1, initial=0.0)
+                    over = rowmax > dmax
+                    step[over] *= (dmax / rowmax[over])[:, None]
+                    big = rowmax.max(initial=0.0)
+                    clipped = xo + step
+                else:
+                    big = np.abs(step).max(initial=0.0)
+                    clipped = xo + step * min(1.0, dmax / big) if big > 0 else xo
                 # before the step: the evaluation's, unless FIRE just stepped back
-                clipped = xo + step * min(1.0, dmax / big) if big > 0 else xo
                 moved = max(ev.moved if P > 0 else nl.max_displacement(xo),
                             nl.max_displacement(clipped))
                 big, moved = part.max_array([big, moved])
                 if big > dmax:
-                    step *= dmax / big
+                    if not self.clip_particle:
+                        step *= dmax / big
                     self.counts[0] += 1
                 x += step.ravel()
                 del x, xo

@@ -59,6 +59,10 @@ GRAN_OPTIONS = {
                        "stiffness: FIRE preconditioned by diag K) or unit"),
     "gran_fire_restart": ("5000", "FIRE starts again from rest (v = 0, dt and alpha reset) "
                           "every this many iterations; 0: never"),
+    "gran_fire_clip": ("particle", "FIRE: a step that would move a particle more than 0.02 "
+                       "mean radii is shortened: particle (only the particles that would move "
+                       "too far) or global (the whole step, every particle; 40,000 spheres at "
+                       "rho 0.78-0.79: 21 % more time over 6 load steps)"),
     "gran_fire_dt_max": ("1.0", "FIRE, stiffness masses: largest time step (the "
                          "preconditioned system's eigenvalues are at most 2: stable below "
                          "1.41; near jamming, 500 spheres, 1.2 took as many iterations, "
@@ -132,7 +136,7 @@ CHECKS = {
     "gran_fallback_nonlocal": ("hertz-first", "coupled", "frozen", "outer"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
     "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),
-    "gran_fire_dt_max": ("real", *POSITIVE),
+    "gran_fire_dt_max": ("real", *POSITIVE), "gran_fire_clip": ("particle", "global"),
     "gran_fire_nl_held": HELD_MODES,
     "gran_fire_nl_hold_start": ("carried", "reset"), "gran_fire_nl_rtol": ("real", *NONNEG),
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),

@@ -71,6 +71,11 @@ ROUTES = {
     "fire-short": ("-gran_fallback_max_it", "10"),   # FIRE stops short: no polish, LM checks
     "lbfgs": ("-gran_method", "lbfgs", "-gran_max_it", "5000"),
     "fire-restart": ("-gran_fire_restart", "20"),    # FIRE from rest every 20 iterations
+    # FIRE's 0.02 R clip on the particles that would move too far only (the default), or on
+    # the whole step: one step of 0.2 R without a predictor, the top layer moves first and
+    # fastest, the clip engages
+    "particle-clip": ("-gran_fire_clip", "particle", "-gran_predictor", "none"),
+    "global-clip": ("-gran_fire_clip", "global", "-gran_predictor", "none"),
 }
 
 
@@ -83,7 +88,8 @@ def test_simple_cubic_column_law(tmp_path, route):
     g = np.arange(n) * 2 * R + R
     X, Y, Z = np.meshgrid(g, g, g, indexing="ij")
     x = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
-    L, delta, steps = 2 * n * R, 0.2, 4
+    L, delta = 2 * n * R, 0.2
+    steps = 1 if route.endswith("-clip") else 4
     scene = f"""
 [material]
 E = {E}
@@ -113,6 +119,10 @@ tolerance = 1e-10
             nxt = [meth] if route == "lm-polish" and not short else ["fire to 1e-10", meth]
             assert [p.split(":")[0] for p in parts[1:1 + len(nxt)]] == nxt
         assert sum(int(s.split(": ")[1].split()[0]) for s in parts) == int(row["newton_its"])
+    if route.endswith("-clip"):
+        import re
+
+        assert sum(int(c) for c in re.findall(r"clipped (\d+)", p.stdout)) > 0, p.stdout
     n_pp = E * np.sqrt(2 * R) / (3 * (1 - nu**2))
     n_pw = n_wall(E, nu, R)
     for k in range(1, steps + 1):
