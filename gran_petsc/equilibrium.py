@@ -665,10 +665,13 @@ class Fire:
                     # only the particles that would move too far: one fast particle in a
                     # rearrangement does not slow the whole bed (a 40,000 bed at rho 0.78:
                     # 23 % of the iterations clipped globally)
-                    rowmax = np.abs(step).max(axis=1, initial=0.0)
-                    over = rowmax > dmax
-                    step[over] *= (dmax / rowmax[over])[:, None]
+                    # (columns by hand: max(axis=1) took 6x as long at 5,000 spheres)
+                    s = np.abs(step)
+                    rowmax = np.maximum(np.maximum(s[:, 0], s[:, 1]), s[:, 2])
                     big = rowmax.max(initial=0.0)
+                    if big > dmax:
+                        over = rowmax > dmax
+                        step[over] *= (dmax / rowmax[over])[:, None]
                     clipped = xo + step
                 else:
                     big = np.abs(step).max(initial=0.0)
