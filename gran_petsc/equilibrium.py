@@ -518,10 +518,11 @@ class Fire:
     the time step of the stiffest contact setting the pace for all (near jamming the
     stiffnesses span decades).  dt starts at 0.2 and is at most -gran_fire_dt_max, 1 (M^-1 K
     has eigenvalues of order 1, at most 2).  "unit": unit masses, dt0 = 0.2/sqrt(k_max), at
-    most 10 dt0.  No particle moves more than 0.02 mean radii per iteration.  Every
-    -gran_fire_restart iterations FIRE starts again from rest.  Nonlocal, on the coupled
-    forces: gamma_NL is re-solved every -gran_fire_nl_every iterations and held in between
-    (the hold halves when the coupled residual grows: HoldWatch; the next solve starts at it,
+    most 10 dt0.  No particle moves more than 0.02 mean radii per iteration (only the fast
+    ones are shortened, or the whole step: -gran_fire_clip).  Every -gran_fire_restart
+    iterations FIRE starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is
+    re-solved every -gran_fire_nl_every iterations and held in between (the hold halves when
+    the coupled residual grows: HoldWatch; the next solve starts at it,
     -gran_fire_nl_hold_start), or swept once per iteration in between (-gran_fire_nl_held
     sweep), or solved at every iteration with the angles (the sweep matrix) held in between
     (-gran_fire_nl_held angles); each solve stops at max(TOL2, -gran_fire_nl_rtol x the
@@ -543,8 +544,8 @@ class Fire:
         self.nl_held = gopt.get_str("gran_fire_nl_held")   # one of gopt.HELD_MODES
         self.nl_rtol = gopt.get_real("gran_fire_nl_rtol")
         self.log_stages = gopt.get_bool("gran_log_stages")
-        # since creation: iterations whose step the global dmax clip shortened, downhill
-        # stops (P <= 0: v zeroed, dt cut), list rebuilds (the stage log reports them)
+        # since creation: iterations in which the dmax clip shortened a step, downhill stops
+        # (P <= 0: v zeroed, dt cut), list rebuilds (the stage log reports them)
         self.counts = np.zeros(3, int)
 
     def getSolution(self):
@@ -664,10 +665,10 @@ class Fire:
                 if self.clip_particle:
                     # only the particles that would move too far: one fast particle in a
                     # rearrangement does not slow the whole bed (a 40,000 bed at rho 0.78:
-                    # 23 % of the iterations clipped globally)
-                    # (columns by hand: max(axis=1) took 6x as long at 5,000 spheres)
-                    s = np.abs(step)
-                    rowmax = np.maximum(np.maximum(s[:, 0], s[:, 1]), s[:, 2])
+                    # 23 % of the iterations clipped globally); the row maximum by columns,
+                    # max(axis=1) took 6x as long
+                    mag = np.abs(step)
+                    rowmax = np.maximum(np.maximum(mag[:, 0], mag[:, 1]), mag[:, 2])
                     big = rowmax.max(initial=0.0)
                     if big > dmax:
                         over = rowmax > dmax
