@@ -97,6 +97,37 @@ def model_gap(H, NL, out):
     return rho, diffs
 
 
+def plot_compare(runs, rho, diffs, title, path, switch_rho=float("nan")):
+    """p_top and Z per run ({model: rows}) and the relative differences against rho."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 3, figsize=(14, 4))
+    for model, rows in runs.items():
+        st = {"hertz": "-", "nonlocal": "--", "auto": ":"}[model]
+        axs[0].plot([r["rho"] for r in rows], [r["p_top"] for r in rows], st, label=model)
+        axs[1].plot([r["rho"] for r in rows], [r["z_mean"] for r in rows], st, label=model)
+    for key in diffs:
+        axs[2].semilogy(rho, np.maximum(diffs[key], 1e-6), label=key)
+    for thr in (0.01, 0.05):
+        axs[2].axhline(thr, color="k", lw=0.7, ls=":")
+    if switch_rho == switch_rho:
+        for a in axs:
+            a.axvline(switch_rho, color="grey", lw=0.7)
+    axs[0].set_ylabel("p_top (MPa)")
+    axs[1].set_ylabel("Z (bulk)")
+    axs[2].set_ylabel("|nonlocal - hertz| / nonlocal")
+    for a in axs:
+        a.set_xlabel("rho")
+        a.legend(fontsize=7)
+        a.grid(True, alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def from_summaries(hertz_dir, nonlocal_dir, label, cmd):
     """The comparison of two finished (or partial) runs from their summary.csv files."""
     runs = {}
@@ -124,30 +155,8 @@ def from_summaries(hertz_dir, nonlocal_dir, label, cmd):
     common.write_csv(OUT / f"{label}_summary.csv", [out], command=cmd,
                      extra={"note": "relative differences are |nonlocal - hertz| / nonlocal "
                             "per load step; z_mean is the bulk Z of summary.csv"})
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axs = plt.subplots(1, 3, figsize=(14, 4))
-    for model, st in (("hertz", "-"), ("nonlocal", "--")):
-        rows = runs[model]
-        axs[0].plot([r["rho"] for r in rows], [r["p_top"] for r in rows], st, label=model)
-        axs[1].plot([r["rho"] for r in rows], [r["z_mean"] for r in rows], st, label=model)
-    for key in diffs:
-        axs[2].semilogy(rho, np.maximum(diffs[key], 1e-6), label=key)
-    for thr in (0.01, 0.05):
-        axs[2].axhline(thr, color="k", lw=0.7, ls=":")
-    axs[0].set_ylabel("p_top (MPa)")
-    axs[1].set_ylabel("Z (bulk)")
-    axs[2].set_ylabel("|nonlocal - hertz| / nonlocal")
-    for a in axs:
-        a.set_xlabel("rho")
-        a.legend(fontsize=7)
-        a.grid(True, alpha=0.3)
-    fig.suptitle(f"{label}: hertz vs nonlocal, {n} common steps")
-    fig.tight_layout()
-    fig.savefig(OUT / f"{label}.png", dpi=120)
-    plt.close(fig)
+    plot_compare(runs, rho, diffs, f"{label}: hertz vs nonlocal, {n} common steps",
+                 OUT / f"{label}.png")
     print(f"[auto] {label}: {n} common steps to rho {out['last_rho']:.4f}; wrote "
           f"{OUT / label}_{{steps,summary}}.csv, {label}.png")
 
@@ -184,10 +193,6 @@ def main():
             if (OUT / name).exists():
                 lst += [r for r in common.read_csv_rows(OUT / name)
                         if float(r["nu"]) not in nus]
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     for nu in nus:
         runs = {}
         for model in ("hertz", "nonlocal", "auto"):
@@ -229,29 +234,9 @@ def main():
         out["time_saved_by_auto_frac"] = (out["time_saved_by_auto_s"] / base
                                           if base else float("nan"))
         summ.append(out)
-        fig, axs = plt.subplots(1, 3, figsize=(14, 4))
-        for model, st in (("hertz", "-"), ("nonlocal", "--"), ("auto", ":")):
-            rows = runs[model][1]
-            axs[0].plot([r["rho"] for r in rows], [r["p_top"] for r in rows], st, label=model)
-            axs[1].plot([r["rho"] for r in rows], [r["z_mean"] for r in rows], st, label=model)
-        for key in diffs:
-            axs[2].semilogy(rho, np.maximum(diffs[key], 1e-6), label=key)
-        for thr in (0.01, 0.05):
-            axs[2].axhline(thr, color="k", lw=0.7, ls=":")
-        if out["auto_switch_rho"] == out["auto_switch_rho"]:
-            for a in axs:
-                a.axvline(out["auto_switch_rho"], color="grey", lw=0.7)
-        axs[0].set_ylabel("p_top (MPa)")
-        axs[1].set_ylabel("Z (bulk)")
-        axs[2].set_ylabel("|nonlocal - hertz| / nonlocal")
-        for a in axs:
-            a.set_xlabel("rho")
-            a.legend(fontsize=7)
-            a.grid(True, alpha=0.3)
-        fig.suptitle(f"500 bed, nu {nu}: hertz vs nonlocal vs auto (grey: auto switch)")
-        fig.tight_layout()
-        fig.savefig(OUT / f"compare_nu{nu}.png", dpi=120)
-        plt.close(fig)
+        plot_compare({m: runs[m][1] for m in ("hertz", "nonlocal", "auto")}, rho, diffs,
+                     f"500 bed, nu {nu}: hertz vs nonlocal vs auto (grey: auto switch)",
+                     OUT / f"compare_nu{nu}.png", out["auto_switch_rho"])
     common.write_csv(OUT / "steps.csv", step_rows, command=cmd)
     common.write_csv(OUT / "summary.csv", summ, command=cmd,
                      extra={"note": "relative differences are |nonlocal - hertz| / nonlocal "
