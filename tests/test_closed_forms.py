@@ -1,5 +1,7 @@
 """Whole runs (CLI) against closed-form solutions of small systems (physics.md)."""
 
+import re
+
 import numpy as np
 import pytest
 from conftest import planes_box, read_step, read_summary, run_scene
@@ -120,8 +122,6 @@ tolerance = 1e-10
             assert [p.split(":")[0] for p in parts[1:1 + len(nxt)]] == nxt
         assert sum(int(s.split(": ")[1].split()[0]) for s in parts) == int(row["newton_its"])
     if route.endswith("-clip"):
-        import re
-
         assert sum(int(c) for c in re.findall(r"clipped (\d+)", p.stdout)) > 0, p.stdout
     n_pp = E * np.sqrt(2 * R) / (3 * (1 - nu**2))
     n_pw = n_wall(E, nu, R)

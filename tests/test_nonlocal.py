@@ -699,7 +699,7 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
         assert float(c[2][key]) == pytest.approx(float(a[2][key]), rel=1e-5), key
     # -gran_fire_nl_hold_start reset: each solve starts at 10 again (step 2 from 10, where it
     # halves to 5 again: "held 5" twice, where the carried run's step 2 starts at 5 and keeps
-    # it; the checkpoint says 10) and ends at the same equilibria
+    # it; the checkpoint says 10) and ends at equilibria close to the carried run's
     reset, p = run_scene(tmp_path, scene, np_=2, out="reset", timeout=600,
                          extra=stages + ("-gran_fire_nl_hold_start", "reset"))
     assert p.stdout.count("fire: gamma_NL held 5 iterations") == 2
