@@ -655,18 +655,19 @@ class Fire:
                 v += dt * a
                 step = dt * v
                 # the list holds while nothing moved more than margin/2 (neighbors.py): rebuild
-                # only when the next evaluation would be past it.  The step clipped by the global
-                # maximum is shorter than the one clipped by this rank's, so the larger of the
-                # displacements before and after the latter bounds it, and one reduction serves
-                # the clip and the bound (the former test, displacement before the step + 2 dmax,
-                # rebuilt a 40,000 bed at rho 0.68 194 times in 2,000 iterations, this one 131)
+                # only when the next evaluation would be past it.  Global clip: the step clipped
+                # by the global maximum is shorter than the one clipped by this rank's, so the
+                # larger of the displacements before and after the latter bounds it (particle
+                # clip: the step is the one taken), and one reduction serves the clip and the
+                # bound (the former test, displacement before the step + 2 dmax, rebuilt a
+                # 40,000 bed at rho 0.68 194 times in 2,000 iterations, this one 131)
                 nl = sysm.contacts.nl
                 xo = x.reshape(-1, 3)
                 if self.clip_particle:
                     # only the particles that would move too far: one fast particle in a
                     # rearrangement does not slow the whole bed (a 40,000 bed at rho 0.78:
                     # 23 % of the iterations clipped globally); the row maximum by columns,
-                    # max(axis=1) took 6x as long
+                    # max(axis=1) took 11x as long (5,000 x 3: 115 against 10 us)
                     mag = np.abs(step)
                     rowmax = np.maximum(np.maximum(mag[:, 0], mag[:, 1]), mag[:, 2])
                     big = rowmax.max(initial=0.0)
