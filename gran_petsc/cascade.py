@@ -51,6 +51,7 @@ class Cascade:
         retry = not solver.rebuilds_itself
         fire = solver.fire
         counts0 = fire.counts.copy() if fire is not None else None
+        builds0 = self.system.rebuilds
         for _ in range(self.max_rebuilds):
             res = (solve or solver.solve)()
             its += res.iterations
@@ -58,10 +59,11 @@ class Cascade:
                     or self.system.displacement_since_build() < 0.25 * self.system.margin):
                 break
             self.system.rebuild()
-        extra = ""
         if fire is not None:
             c = fire.counts - counts0
             extra = f" (clipped {c[0]}, downhill {c[1]}, rebuilds {c[2]})"
+        else:
+            extra = f" (rebuilds {self.system.rebuilds - builds0})"
         self.stages.append((solver.label, solver.ftol, its, time.perf_counter() - t,
                             res.converged, extra))
         res.iterations = its

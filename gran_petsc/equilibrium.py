@@ -753,8 +753,6 @@ class Lbfgs:
             r = eq._reason(it)
             if r != 0:
                 return r == 1, STOP_REASON[r], it, 0
-            if sysm.displacement_since_build() + dmax > 0.5 * sysm.margin:
-                sysm.rebuild()     # the trial points below stay inside the Verlet skin
             ev = sysm.evaluate()
             g = ev.grad.copy()
             if U is None:
@@ -779,11 +777,18 @@ class Lbfgs:
                 if gd < 0 or not mem:
                     break
                 mem = []   # not a descent direction: forget the curvature pairs
+            x0 = sysm.X.getArray().copy()
+            xo = x0.reshape(-1, 3)
             big = part.max(float(np.sqrt(np.einsum("ij,ij->i", d, d)).max(initial=0.0)))
             alpha = min(1.0, dmax / big) if big > 0 else 1.0
-            x = sysm.X.getArray()
-            x0 = x.copy()
-            del x
+            # the trial points x0 + a d, a <= alpha, stay within the larger of the
+            # displacements since the build at a = 0 and a = alpha (convex in a): rebuild
+            # only when that passes the skin (before: whenever the displacement passed
+            # margin/2 - dmax, which a rearrangement does every few iterations)
+            nl = sysm.contacts.nl
+            if part.max(max(nl.max_displacement(xo), nl.max_displacement(xo + alpha * d))) \
+                    > 0.5 * sysm.margin:
+                sysm.rebuild()
             accepted = False
             for _ in range(self.BACKTRACKS):
                 sysm.X.setArray(x0 + alpha * d.ravel())

@@ -80,6 +80,7 @@ class ParticleSystem:
         self.nl_frozen = False
         self.halo = self.contacts = self._K = None
         self._cache = []
+        self.rebuilds = 0   # list builds so far (the stage log reports them per solver)
 
     # layout ---------------------------------------------------------------------------
     @property
@@ -96,6 +97,7 @@ class ParticleSystem:
     def rebuild(self):
         """New halo, candidate list, contacts and matrix pattern at the current X."""
         EV_DETECT.begin()
+        self.rebuilds += 1
         if self.halo is not None:
             self.halo.destroy()
         if self._K is not None:

@@ -78,7 +78,13 @@ ROUTES = {
     # fastest, the clip engages
     "particle-clip": ("-gran_fire_clip", "particle", "-gran_predictor", "none"),
     "global-clip": ("-gran_fire_clip", "global", "-gran_predictor", "none"),
+    # L-BFGS first (bench/README: faster on compacted 40,000 beds); no predictor, so its
+    # 0.05 R steps leave the skin and it must rebuild the list on the way
+    "lbfgs-first": ("-gran_step_start", "method", "-gran_method", "lbfgs", "-gran_max_it",
+                    "5000", "-gran_predictor", "none"),
 }
+# the routes whose first stage is the method, FIRE only when it fails
+METHOD_FIRST = {"method-first": "lm to 1e-10", "lbfgs-first": "lbfgs to 1e-10"}
 
 
 @pytest.mark.parametrize("route", ROUTES)
@@ -91,7 +97,7 @@ def test_simple_cubic_column_law(tmp_path, route):
     X, Y, Z = np.meshgrid(g, g, g, indexing="ij")
     x = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
     L, delta = 2 * n * R, 0.2
-    steps = 1 if route.endswith("-clip") else 4
+    steps = 1 if route.endswith("-clip") or route == "lbfgs-first" else 4
     scene = f"""
 [material]
 E = {E}
@@ -109,11 +115,11 @@ tolerance = 1e-10
     stages = [ln for ln in p.stdout.splitlines() if ln.startswith("  stages: ")]
     rows = read_summary(out)                 # step 0 is solved too
     assert len(stages) == len(rows) == steps + 1
-    first = "lm to 1e-10" if route == "method-first" else "fire to 0.001"
+    first = METHOD_FIRST.get(route, "fire to 0.001")
     for line, row in zip(stages, rows):
         parts = line[len("  stages: "):].split("; ")
         assert parts[0].startswith(first + ":")
-        if route != "method-first":
+        if route not in METHOD_FIRST:
             # FIRE from rest to the tolerance, LM checks; with a polish budget LM polishes
             # what FIRE brought to 1e-3
             short = "(not converged)" in parts[0]
@@ -123,6 +129,9 @@ tolerance = 1e-10
         assert sum(int(s.split(": ")[1].split()[0]) for s in parts) == int(row["newton_its"])
     if route.endswith("-clip"):
         assert sum(int(c) for c in re.findall(r"clipped (\d+)", p.stdout)) > 0, p.stdout
+    if route == "lbfgs-first":
+        assert int(re.search(r"lbfgs to 1e-10: \d+ its [\d.]+ s \(rebuilds (\d+)\)",
+                             stages[-1])[1]) > 0, p.stdout
     n_pp = E * np.sqrt(2 * R) / (3 * (1 - nu**2))
     n_pw = n_wall(E, nu, R)
     for k in range(1, steps + 1):
