@@ -368,3 +368,36 @@ def written_state(out, rho, die_radius):
     if not bed.exists():
         write_bed_csv(bed, x, r)
     return bed, height_for(r, die_radius, rho_k), rho_k
+
+
+def system_at_rho(scene_path, src, rho, comm):
+    """(scene, die, system): a paper-study scene's bed at the positions of src compressed
+    affinely in z to rho, as a load step's predictor does.  src: a jamming_diag --save file
+    or a jamming.h5 (x, attrs height), or a run's checkpoint.h5 (particles/x at its attrs
+    rho; its die_height is the path's start, the jammed height, not the step's: compressing
+    from it, before 2026-12-15 07:15, overcompressed the bed).  Call after petsc4py.init."""
+    import h5py
+
+    from gran_petsc import options as gopt
+    from gran_petsc.app import load_bed, make_die, make_system, make_walls, scene_from_arg
+    from gran_petsc.walls import Die
+
+    scene = scene_from_arg(str(scene_path))
+    gopt.apply_scene(scene.solver)
+    gopt.apply_builtin()
+    bed = load_bed(scene, comm)
+    die = make_die(scene, bed)
+    with h5py.File(src, "r") as f:
+        if "height" in f.attrs:
+            h0 = float(f.attrs["height"])
+        else:
+            h0 = die.height_for(bed.solid_volume(), float(f.attrs["rho"]))
+        x = f["x"][...] if "x" in f else f["particles/x"][...]
+    h = die.height_for(bed.solid_volume(), rho)
+    x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * (h / h0)
+    die = Die(die.radius, die.center, die.bottom, h)
+    walls, _, _ = make_walls(scene, die)
+    system = make_system(scene, bed, walls, comm)
+    system.X.setArray(x[system.part.owned_gid].ravel())
+    system.rebuild()
+    return scene, die, system

@@ -14,19 +14,19 @@ from the step's start over the bed: a rearrangement of a few, or of the whole be
 import argparse
 import sys
 import time
+from pathlib import Path
 
 import petsc4py
 
 petsc4py.init(sys.argv[:1])
 
-import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 from mpi4py import MPI  # noqa: E402
 
-from gran_petsc import options as gopt  # noqa: E402
-from gran_petsc.app import load_bed, make_die, make_system, make_walls, scene_from_arg  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common  # noqa: E402
 from gran_petsc.equilibrium import Equilibrium  # noqa: E402
-from gran_petsc.walls import Die  # noqa: E402
 
 
 def main():
@@ -40,21 +40,8 @@ def main():
     comm = MPI.COMM_WORLD
     if comm.size > 1:
         sys.exit("fire_trace: np 1 only (it reads the owned rows as the whole bed)")
-    scene = scene_from_arg(a.scene)
-    gopt.apply_scene(scene.solver)
-    gopt.apply_builtin()
-    bed = load_bed(scene, comm)
-    die = make_die(scene, bed)
-    with h5py.File(a.checkpoint, "r") as f:
-        h0 = die.height_for(bed.solid_volume(), float(f.attrs["rho"]))
-        x = f["particles/x"][...]
-    h = die.height_for(bed.solid_volume(), a.rho)
-    x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * (h / h0)
-    die = Die(die.radius, die.center, die.bottom, h)
-    walls, _, _ = make_walls(scene, die)
-    s = make_system(scene, bed, walls, comm)
-    s.X.setArray(x[s.part.owned_gid].ravel())
-    s.rebuild()
+    _, die, s = common.system_at_rho(a.scene, a.checkpoint, a.rho, comm)
+    h = die.height0
     R = s.r_mean
     x_start = s.x_owned().copy()
     rec = []

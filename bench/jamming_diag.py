@@ -38,12 +38,8 @@ sys.path.insert(0, str(HERE))
 
 import common  # noqa: E402
 from gran_petsc import observables  # noqa: E402
-from gran_petsc import options as gopt  # noqa: E402
-from gran_petsc.app import (load_bed, make_die, make_system, make_walls,  # noqa: E402
-                            scene_from_arg)
 from gran_petsc.equilibrium import Equilibrium  # noqa: E402
 from gran_petsc.parallel import log  # noqa: E402
-from gran_petsc.walls import Die  # noqa: E402
 
 RUN = common.WORK / "paper_study" / "n40000_hertz_nu0.35"
 
@@ -60,28 +56,9 @@ def main():
                     "jamming_diag.csv")
     args = ap.parse_args(common.split_petsc_argv(sys.argv[1:])[1])
     comm = MPI.COMM_WORLD
-    scene = scene_from_arg(str(args.run / "scene.toml"))
-    gopt.apply_scene(scene.solver)
-    gopt.apply_builtin()
-    bed = load_bed(scene, comm)
-    die = make_die(scene, bed)
     src = args.load or args.run / "run" / "jamming.h5"
-    with h5py.File(src, "r") as f:
-        # a --save file or jamming.h5 (x, height), or a run's checkpoint.h5 (particles/x at
-        # the step's rho; its die_height is the path's start, the jammed height, not the
-        # step's: compressing from it, before 2026-12-15 07:15, overcompressed the bed)
-        if "height" in f.attrs:
-            h0 = float(f.attrs["height"])
-        else:
-            h0 = die.height_for(bed.solid_volume(), float(f.attrs["rho"]))
-        x = f["x"][...] if "x" in f else f["particles/x"][...]
-    h = die.height_for(bed.solid_volume(), args.rho)
-    x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * (h / h0)
-    die = Die(die.radius, die.center, die.bottom, h)
-    walls, _, _ = make_walls(scene, die)
-    system = make_system(scene, bed, walls, comm)
-    system.X.setArray(x[system.part.owned_gid].ravel())
-    system.rebuild()
+    _, die, system = common.system_at_rho(args.run / "scene.toml", src, args.rho, comm)
+    h = die.height0
     rows = []
     for spec in args.stages.split(","):
         method, ftol, max_it = spec.split(":")
