@@ -545,8 +545,8 @@ class Fire:
         self.nl_rtol = gopt.get_real("gran_fire_nl_rtol")
         self.log_stages = gopt.get_bool("gran_log_stages")
         # since creation: iterations in which the dmax clip shortened a step, downhill stops
-        # (P <= 0: v zeroed, dt cut), list rebuilds (the stage log reports them)
-        self.counts = np.zeros(3, int)
+        # (P <= 0: v zeroed, dt cut) (the stage log reports them, and the system's rebuilds)
+        self.counts = np.zeros(2, int)
 
     def getSolution(self):
         return self.eq.system.X
@@ -690,7 +690,6 @@ class Fire:
                 del x, xo
                 if moved > 0.5 * sysm.margin:
                     sysm.rebuild()
-                    self.counts[2] += 1
                 it += 1
         finally:
             if rtol:
