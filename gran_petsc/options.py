@@ -97,9 +97,9 @@ GRAN_OPTIONS = {
                       "(baij unless a -*pc_type asks for a preconditioner BAIJ lacks)"),
     "gran_monitor": (None, "print the force-balance residual at every Newton iteration"),
     "gran_log_stages": (None, "print, after each full solve (load step, jammed state), the "
-                        "iterations and seconds of each stage (FIRE, the method); for FIRE "
-                        "also its steps shortened by the 0.02 R clip, its downhill stops and "
-                        "its Verlet list rebuilds"),
+                        "iterations, seconds and Verlet list rebuilds of each stage (FIRE, "
+                        "the method); for FIRE also its steps shortened by the 0.02 R clip "
+                        "and its downhill stops"),
     "gran_lm_lambda0": ("1e-3", "lm: initial damping lambda"),
     "gran_lm_lambda_min": ("1e-12", "lm: smallest damping"),
     "gran_lm_merit": ("energy", "lm: acceptance merit, energy (with gamma_NL frozen) or "
