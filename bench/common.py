@@ -371,7 +371,7 @@ def written_state(out, rho, die_radius):
 
 
 def system_at_rho(scene_path, src, rho, comm):
-    """(scene, die, system): a paper-study scene's bed at the positions of src compressed
+    """(die, system): a paper-study scene's bed at the positions of src compressed
     affinely in z to rho, as a load step's predictor does.  src: a jamming_diag --save file
     or a jamming.h5 (x, attrs height), or a run's checkpoint.h5 (particles/x at its attrs
     rho; its die_height is the path's start, the jammed height, not the step's: compressing
@@ -400,4 +400,4 @@ def system_at_rho(scene_path, src, rho, comm):
     system = make_system(scene, bed, walls, comm)
     system.X.setArray(x[system.part.owned_gid].ravel())
     system.rebuild()
-    return scene, die, system
+    return die, system

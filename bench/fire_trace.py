@@ -40,7 +40,7 @@ def main():
     comm = MPI.COMM_WORLD
     if comm.size > 1:
         sys.exit("fire_trace: np 1 only (it reads the owned rows as the whole bed)")
-    _, die, s = common.system_at_rho(a.scene, a.checkpoint, a.rho, comm)
+    die, s = common.system_at_rho(a.scene, a.checkpoint, a.rho, comm)
     h = die.height0
     R = s.r_mean
     x_start = s.x_owned().copy()
@@ -62,9 +62,10 @@ def main():
     s.rebuild = traced_rebuild
     eq = Equilibrium(s, method="fire")
     eq.ftol, eq.max_it = a.ftol, a.max_it
-    t = time.perf_counter()
+    t, builds0 = time.perf_counter(), s.rebuilds
     res = eq.solve()
-    clipped, downhill, rebuilds = eq.solver.counts
+    clipped, downhill = eq.solver.counts
+    rebuilds = s.rebuilds - builds0
     print(f"FIRE: {res.reason}, {res.iterations} iterations, residual {res.residual:.3e}, "
           f"{time.perf_counter() - t:.1f} s; clipped {clipped}, downhill {downhill}, "
           f"rebuilds {rebuilds}")

@@ -57,7 +57,7 @@ def main():
     args = ap.parse_args(common.split_petsc_argv(sys.argv[1:])[1])
     comm = MPI.COMM_WORLD
     src = args.load or args.run / "run" / "jamming.h5"
-    _, die, system = common.system_at_rho(args.run / "scene.toml", src, args.rho, comm)
+    die, system = common.system_at_rho(args.run / "scene.toml", src, args.rho, comm)
     h = die.height0
     rows = []
     for spec in args.stages.split(","):

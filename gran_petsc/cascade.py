@@ -59,10 +59,12 @@ class Cascade:
                     or self.system.displacement_since_build() < 0.25 * self.system.margin):
                 break
             self.system.rebuild()
-        extra = f" (rebuilds {self.system.rebuilds - builds0})"
-        if fire is not None:
+        built = self.system.rebuilds - builds0
+        if fire is None:
+            extra = f" (rebuilds {built})"
+        else:
             c = fire.counts - counts0
-            extra = f" (clipped {c[0]}, downhill {c[1]}, " + extra[2:]
+            extra = f" (clipped {c[0]}, downhill {c[1]}, rebuilds {built})"
         self.stages.append((solver.label, solver.ftol, its, time.perf_counter() - t,
                             res.converged, extra))
         res.iterations = its

@@ -78,7 +78,7 @@ ROUTES = {
     # fastest, the clip engages
     "particle-clip": ("-gran_fire_clip", "particle", "-gran_predictor", "none"),
     "global-clip": ("-gran_fire_clip", "global", "-gran_predictor", "none"),
-    # L-BFGS first (bench/README: faster on compacted 40,000 beds); no predictor, so its
+    # L-BFGS first (bench/README: fewer iterations on compacted 40,000 beds); no predictor, so its
     # 0.05 R steps leave the skin and it must rebuild the list on the way
     "lbfgs-first": ("-gran_step_start", "method", "-gran_method", "lbfgs", "-gran_max_it",
                     "5000", "-gran_predictor", "none"),
