@@ -654,10 +654,10 @@ class Fire:
                     self.counts[1] += 1
                 v += dt * a
                 step = dt * v
-                # the list holds while nothing moved more than margin/2 (neighbors.py): rebuild
+                # the list holds while its drift is below margin/2 (neighbors.py): rebuild
                 # only when the next evaluation would be past it.  Global clip: the step clipped
-                # by the global maximum is shorter than the one clipped by this rank's, so the
-                # larger of the displacements before and after the latter bounds it (particle
+                # by the global maximum is shorter than the one clipped by this rank's, so each
+                # particle's larger displacement before and after the latter bounds it (particle
                 # clip: the step is the one taken), and one reduction serves the clip and the
                 # bound (the former test, displacement before the step + 2 dmax, rebuilt a
                 # 40,000 bed at rho 0.68 194 times in 2,000 iterations, this one 131)
@@ -679,9 +679,9 @@ class Fire:
                     big = np.abs(step).max(initial=0.0)
                     clipped = xo + step * min(1.0, dmax / big) if big > 0 else xo
                 # before the step: the evaluation's, unless FIRE just stepped back
-                moved = max(ev.moved if P > 0 else nl.max_displacement(xo),
-                            nl.max_displacement(clipped))
-                big, moved = part.max_array([big, moved])
+                u = np.maximum(ev.disp if P > 0 else nl.displacements(xo),
+                               nl.displacements(clipped))
+                moved, big = sysm.drift(u, big)
                 if big > dmax:
                     if not self.clip_particle:
                         step *= dmax / big
@@ -785,7 +785,7 @@ class Lbfgs:
             # only when that passes the skin (before: whenever the displacement passed
             # margin/2 - dmax, which a rearrangement does every few iterations)
             nl = sysm.contacts.nl
-            if part.max(max(nl.max_displacement(xo), nl.max_displacement(xo + alpha * d))) \
+            if sysm.drift(np.maximum(nl.displacements(xo), nl.displacements(xo + alpha * d))) \
                     > 0.5 * sysm.margin:
                 sysm.rebuild()
             accepted = False

@@ -2,7 +2,12 @@
 
 Candidates are every pair (at least one endpoint owned by this rank) closer than
 R_i + R_j + margin, and every owned particle within margin of a wall.  The list stays valid
-while no particle has moved more than margin/2 since it was built.
+while the two largest displacements since it was built sum to less than margin: a pair left
+out was at least margin apart, and closing that gap takes both of its particles' moves
+(`drift`, half that sum, is what the solvers compare with margin/2; a particle against a
+fixed wall is covered too, its own move being at most the sum).  In a rearrangement of a
+compacted bed a few particles move while the rest stand still, so this holds the list longer
+than the largest displacement alone (margin/2) would.
 """
 
 from __future__ import annotations
@@ -22,12 +27,24 @@ class NeighborList:
     x_ref: np.ndarray  # [n_owned, 3] owned positions at build time
     margin: float
 
-    def max_displacement(self, x_owned: np.ndarray) -> float:
-        """Largest displacement of an owned particle since the build."""
-        if len(x_owned) == 0:
-            return 0.0
+    def displacements(self, x_owned: np.ndarray) -> np.ndarray:
+        """Each owned particle's displacement since the build."""
         d = x_owned - self.x_ref
-        return float(np.sqrt(np.einsum("ij,ij->i", d, d).max()))
+        return np.sqrt(np.einsum("ij,ij->i", d, d))
+
+
+def top_two(u: np.ndarray) -> np.ndarray:
+    """The two largest of this rank's displacements u (zeros where it has fewer)."""
+    if len(u) > 2:
+        u = np.partition(u, len(u) - 2)[-2:]
+    return np.sort(np.concatenate([np.zeros(2 - len(u)), u]))[::-1]
+
+
+def drift(tops: np.ndarray) -> float:
+    """Half the sum of the two largest displacements over all ranks, from each rank's
+    top_two (rows): the list holds while this is below margin/2."""
+    t = np.sort(np.asarray(tops, float).ravel())
+    return 0.5 * float(t[-2:].sum()) if len(t) > 1 else 0.5 * float(t.sum())
 
 
 def find_pairs(x, r, petsc, n_owned, margin):

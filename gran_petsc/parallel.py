@@ -103,6 +103,14 @@ class Partition:
         self.comm.Allreduce(a, out, op=MPI.MAX)
         return out
 
+    def gather_rows(self, a):
+        """Every rank's small array a, one row per rank (one collective for reductions that
+        are neither sums nor maxima, such as the two largest displacements)."""
+        a = np.ascontiguousarray(a, dtype=float)
+        out = np.empty((self.size, len(a)))
+        self.comm.Allgather(a, out)
+        return out
+
     def any(self, flag: bool) -> bool:
         return bool(self.comm.allreduce(bool(flag), op=MPI.LOR))
 

@@ -37,7 +37,7 @@ class Evaluation:
     finite: bool
     valid: bool            # False: a particle left the Verlet skin; the list may miss contacts
     f_floor: float         # force of an overlap of -gran_overlap_floor x R: counts as zero
-    moved: float           # this rank's largest displacement since the list build (FIRE reuses)
+    disp: np.ndarray       # [n_owned] displacements since the list build (FIRE reuses them)
 
     @property
     def residual(self) -> float:
@@ -171,12 +171,15 @@ class ParticleSystem:
         g2 = np.einsum("ij,ij->i", grad, grad)
         gmax = float(np.sqrt(g2.max())) if len(grad) else 0.0
         finite = bool(np.isfinite(gmax) and np.isfinite(fsum)) and not fold
-        moved = c.nl.max_displacement(x[:self.n_owned])
-        stale = moved > 0.5 * self.margin
-        sums = self.part.sum_array([fsum, cnt, 0.0 if finite else 1.0, float(stale), g2.sum()])
-        gmax = self.part.max(gmax if np.isfinite(gmax) else np.inf)
+        disp = c.nl.displacements(x[:self.n_owned])
+        # one collective for the sums, the maximum and the list's drift (neighbors.py)
+        rows = self.part.gather_rows([fsum, cnt, 0.0 if finite else 1.0, g2.sum(),
+                                      gmax if np.isfinite(gmax) else np.inf,
+                                      *neighbors.top_two(disp)])
+        sums, gmax = rows[:, :4].sum(axis=0), float(rows[:, 4].max())
+        held = not neighbors.drift(rows[:, 5:]) > 0.5 * self.margin   # nan: finite says so
         ev = Evaluation(x, state, grad, sums[0] / sums[1] if sums[1] else 0.0, sums[1], gmax,
-                        float(np.sqrt(sums[4])), sums[2] == 0, sums[3] == 0, self.f_floor, moved)
+                        float(np.sqrt(sums[3])), sums[2] == 0, held, self.f_floor, disp)
         self._cache = ([(ev, tag)] + self._cache)[:3]
         EV_CONTACT.end()
         return ev
@@ -207,4 +210,12 @@ class ParticleSystem:
         return self.part.sum_array(self.contacts.wall_forces(ev.state, len(self.walls)))
 
     def displacement_since_build(self) -> float:
-        return self.part.max(self.contacts.nl.max_displacement(self.x_owned()))
+        """The list's drift at X (neighbors.py; the list holds below margin/2)."""
+        return self.drift(self.contacts.nl.displacements(self.x_owned()))
+
+    def drift(self, disp: np.ndarray, *maxima):
+        """The list's drift over all ranks from this rank's displacements disp (owned), and
+        the global maxima of the given local values in the same collective."""
+        rows = self.part.gather_rows([*neighbors.top_two(disp), *maxima])
+        d = neighbors.drift(rows[:, :2])
+        return (d, *rows[:, 2:].max(axis=0)) if maxima else d
