@@ -1,8 +1,10 @@
 """One equilibrium at fixed walls: the run's method and the FIRE fallback, in which order.
 
 Used by every full solve: each load step (loading.Compaction) and the jammed state
-(jamming.jam).  -gran_step_start fire (default): FIRE first; otherwise the method first and
-FIRE when it fails.  Hertz: FIRE follows the rearrangement to -gran_fallback_ftol, then the
+(jamming.jam).  -gran_step_start fire (default): FIRE first; method: the method first and
+FIRE when it fails; auto: as fire, but a Hertz load step whose start is well above jamming
+(-gran_lbfgs_z contacts per particle) starts with L-BFGS (skin -gran_lbfgs_skin), and FIRE
+goes on only when it fails; the method checks.  Hertz: FIRE follows the rearrangement to -gran_fallback_ftol, then the
 method polishes with at most -gran_polish_max_it iterations (default 0: FIRE from rest goes on
 to -gran_ftol, the method checks).  Nonlocal: FIRE on the coupled forces to -gran_ftol
 (-gran_fallback_nonlocal coupled; with -gran_polish_max_it > 0 to -gran_fallback_ftol and
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import time
 
+from gran_petsc import observables
 from gran_petsc import options as gopt
 from gran_petsc.equilibrium import Equilibrium, SolveResult
 from gran_petsc.parallel import log
@@ -32,13 +35,22 @@ class Cascade:
         self.system, self.solver = system, solver
         self.max_rebuilds = 50
         self.fallback = None
-        self.fire_first = gopt.get_str("gran_step_start") == "fire"
+        start = gopt.get_str("gran_step_start")
+        self.fire_first = start in ("fire", "auto")
         self.polish_max_it = gopt.get_int("gran_polish_max_it")
         fallback = fallback or gopt.get_str("gran_fallback")
         if fallback == "fire" and solver.method != "fire":
             self.fallback = Equilibrium(system, method="fire")
             self.fallback.ftol = max(solver.ftol, gopt.get_real("gran_fallback_ftol"))
             self.fallback.max_it = gopt.get_int("gran_fallback_max_it")
+        # auto: compacted Hertz steps start with L-BFGS (40,000 spheres, steps 86-95 side by
+        # side: 0.67x FIRE's time, half its iterations; bench/README.md "L-BFGS first")
+        self.lbfgs = None
+        if start == "auto" and self.fallback is not None and solver.method != "lbfgs":
+            self.lbfgs = Equilibrium(system, method="lbfgs")
+            self.lbfgs.max_it = gopt.get_int("gran_lbfgs_max_it")
+            self.lbfgs_z = gopt.get_real("gran_lbfgs_z")
+            self.lbfgs_skin = gopt.get_real("gran_lbfgs_skin")
         self.log_stages = gopt.get_bool("gran_log_stages")
         self.stages = []   # (method, ftol, iterations, seconds, converged) of the last solve
 
@@ -83,13 +95,21 @@ class Cascade:
         """start_only: hertz-first's Hertz equilibrium, only the coupled FIRE's start."""
         nl = self.system.nonlocal_model
         hertz = nl is None or not nl.active
+        lb = None
+        if (self.lbfgs is not None and hertz and not start_only
+                and self._contacts_per_particle() >= self.lbfgs_z):
+            lb = self._lbfgs_first()
+            if lb.converged:
+                return lb
         if self.fire_first and self.fallback is not None:
             # Hertz: FIRE to -gran_fallback_ftol, then the method polishes: 1.4x faster than
             # the method first over a 5,000-sphere study's steps 1-44, 2.2x on a 40,000-sphere
             # step (bench/README.md); LM crawls through the rearrangements of most steps.
             # Nonlocal: Newton-Krylov first took 8-33x FIRE's time on a step, then failed
             # (1,000 spheres; bench/README.md, "Nonlocal steps start with FIRE")
-            res = SolveResult(False, "fire first", 0, 0, float("nan"))
+            res = (SolveResult(False, "fire first", 0, 0, float("nan")) if lb is None else
+                   SolveResult(False, f"lbfgs {lb.reason}", lb.iterations,
+                               lb.linear_iterations, lb.residual))
         else:
             res = self.solve_with(self.solver)
         if res.converged or self.fallback is None:
@@ -175,6 +195,31 @@ class Cascade:
         again.linear_iterations = lin
         if not again.converged:
             again.reason = reason
+        return again
+
+    def _contacts_per_particle(self):
+        """2 x force-carrying pairs / particles at the step's start (after the predictor):
+        from the state, so a resumed run decides as the run did."""
+        n_pp, _ = observables.contact_counts(self.system, self.system.evaluate())
+        return 2.0 * n_pp / self.system.part.n_total
+
+    def _lbfgs_first(self) -> SolveResult:
+        """L-BFGS to -gran_ftol with its own skin, then the method checks; unconverged, the
+        result says so and FIRE goes on from where L-BFGS stopped."""
+        sysm = self.system
+        margin = sysm.margin
+        sysm.margin = self.lbfgs_skin * sysm.r_mean
+        sysm.rebuild()
+        try:
+            res = self.solve_with(self.lbfgs)
+        finally:
+            sysm.margin = margin
+            sysm.rebuild()
+        if not res.converged:
+            return res
+        again = self.solve_with(self.solver)
+        again.iterations += res.iterations
+        again.linear_iterations += res.linear_iterations
         return again
 
     @property

@@ -26,12 +26,24 @@ GRAN_OPTIONS = {
                        "equilibrium)"),
     "gran_fallback": ("fire", "when the method fails on a step: fire (FIRE follows the "
                       "rearrangement, then the method polishes) or none"),
-    "gran_step_start": ("fire", "how a load step starts: fire (Hertz: FIRE to "
+    "gran_step_start": ("auto", "how a load step starts: fire (Hertz: FIRE to "
                         "-gran_fallback_ftol, then the method polishes: -gran_polish_max_it; "
                         "nonlocal: as -gran_fallback_nonlocal says, by default the Hertz "
                         "equilibrium, then FIRE on the coupled forces to -gran_ftol; the "
-                        "method checks) or method (the "
-                        "method first, FIRE only when it fails)"),
+                        "method checks), method (the "
+                        "method first, FIRE only when it fails) or auto (fire, but a Hertz "
+                        "step whose start has -gran_lbfgs_z contacts per particle starts with "
+                        "L-BFGS, skin -gran_lbfgs_skin, to -gran_ftol; FIRE as fire if it "
+                        "fails; the method checks)"),
+    "gran_lbfgs_z": ("8", "-gran_step_start auto: a Hertz load step starts with L-BFGS when "
+                     "its start (after the predictor) has at least this many force-carrying "
+                     "particle contacts per particle (2 x pairs / particles); below, near "
+                     "jamming, L-BFGS stalls"),
+    "gran_lbfgs_skin": ("0.4", "-gran_step_start auto: the Verlet skin (mean radii) while "
+                        "L-BFGS starts a step (it moves particles up to 0.05 R per iteration; "
+                        "with 0.2 it rebuilds the list every few iterations)"),
+    "gran_lbfgs_max_it": ("5000", "-gran_step_start auto: L-BFGS iterations before FIRE takes "
+                          "the step over"),
     "gran_polish_max_it": ("0", "once FIRE reached -gran_fallback_ftol (Hertz, nonlocal "
                            "coupled): the method polishes with at most this many iterations; "
                            "if that is not enough (a crawl through a rearrangement), or with "
@@ -132,7 +144,9 @@ CHECKS = {
     "gran_predictor": ("affine", "secant", "none"),
     "gran_jam_predictor": ("affine", "none"), "gran_fallback": ("fire", "none"),
     "gran_fallback_ftol": ("real", *POSITIVE), "gran_fallback_max_it": ("int", 1, False),
-    "gran_step_start": ("fire", "method"), "gran_polish_max_it": ("int", *NONNEG),
+    "gran_step_start": ("fire", "method", "auto"), "gran_polish_max_it": ("int", *NONNEG),
+    "gran_lbfgs_z": ("real", *NONNEG), "gran_lbfgs_skin": ("real", *POSITIVE),
+    "gran_lbfgs_max_it": ("int", 1, False),
     "gran_fallback_nonlocal": ("hertz-first", "coupled", "frozen", "outer"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
     "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),

@@ -70,7 +70,7 @@ def test_unknown_command_line_option_and_help():
     ("-gran_jam_fire_max_it", "-5", "-gran_jam_fire_max_it '-5': expected an integer >= 1"),
     ("-gran_predictor", "foo", "expected one of affine, secant, none"),
     ("-gran_jam_predictor", "secant", "expected one of affine, none"),
-    ("-gran_step_start", "lm", "expected one of fire, method"),
+    ("-gran_step_start", "lm", "expected one of fire, method, auto"),
     ("-gran_polish_max_it", "-1", "-gran_polish_max_it '-1': expected an integer >= 0"),
     ("-gran_fire_restart", "-5", "-gran_fire_restart '-5': expected an integer >= 0"),
     ("-gran_fire_nl_every", "0", "-gran_fire_nl_every '0': expected an integer >= 1"),

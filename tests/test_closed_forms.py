@@ -82,6 +82,12 @@ ROUTES = {
     # 0.05 R steps leave the skin and it must rebuild the list on the way
     "lbfgs-first": ("-gran_step_start", "method", "-gran_method", "lbfgs", "-gran_max_it",
                     "5000", "-gran_predictor", "none"),
+    # -gran_step_start auto with the threshold at 0 contacts per particle (a step of this box
+    # starts with none: no die, no predictor): L-BFGS, the method checks; cut short, FIRE
+    # goes on from where it stopped
+    "auto-lbfgs": ("-gran_step_start", "auto", "-gran_lbfgs_z", "0"),
+    "auto-lbfgs-short": ("-gran_step_start", "auto", "-gran_lbfgs_z", "0",
+                         "-gran_lbfgs_max_it", "3"),
 }
 # the routes whose first stage is the method, FIRE only when it fails
 METHOD_FIRST = {"method-first": "lm to 1e-10", "lbfgs-first": "lbfgs to 1e-10"}
@@ -116,17 +122,31 @@ tolerance = 1e-10
     rows = read_summary(out)                 # step 0 is solved too
     assert len(stages) == len(rows) == steps + 1
     first = METHOD_FIRST.get(route, "fire to 0.001")
+    handed_over = 0
     for line, row in zip(stages, rows):
         parts = line[len("  stages: "):].split("; ")
-        assert parts[0].startswith(first + ":")
-        if route not in METHOD_FIRST:
+        if route.startswith("auto"):
+            # L-BFGS first; converged, the method checks; if not, the FIRE route follows
+            assert parts[0].startswith("lbfgs to 1e-10:")
+            if not parts[0].endswith("(not converged)"):
+                assert [p.split(":")[0] for p in parts] == ["lbfgs to 1e-10", "lm to 1e-10"]
+                parts = None
+            else:
+                handed_over += 1
+                parts = parts[1:]
+        if parts is not None:
+            assert parts[0].startswith(first + ":")
+        if parts is not None and route not in METHOD_FIRST:
             # FIRE from rest to the tolerance, LM checks; with a polish budget LM polishes
             # what FIRE brought to 1e-3
             short = "(not converged)" in parts[0]
             meth = "lbfgs to 1e-10" if route == "lbfgs" else "lm to 1e-10"
             nxt = [meth] if route == "lm-polish" and not short else ["fire to 1e-10", meth]
             assert [p.split(":")[0] for p in parts[1:1 + len(nxt)]] == nxt
-        assert sum(int(s.split(": ")[1].split()[0]) for s in parts) == int(row["newton_its"])
+        every = line[len("  stages: "):].split("; ")
+        assert sum(int(s.split(": ")[1].split()[0]) for s in every) == int(row["newton_its"])
+    # the short L-BFGS hands every loaded step to FIRE; the full one none
+    assert handed_over == {"auto-lbfgs": 0, "auto-lbfgs-short": steps}.get(route, 0)
     if route.endswith("-clip"):
         assert sum(int(c) for c in re.findall(r"clipped (\d+)", p.stdout)) > 0, p.stdout
     if route == "lbfgs-first":
