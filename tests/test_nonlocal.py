@@ -290,7 +290,7 @@ tolerance = 1e-8
 
     d = approach
     P0 = nw * (d / 2) ** 1.5
-    P, Q, u = fsolve(eqs, [P0, 0.1 * P0, 0.0], args=(d,), xtol=1e-14)
+    P, Q, u = fsolve(eqs, [P0, 0.1 * P0, 0.0], args=(d,), xtol=1e-12)
     assert Q > 0.01 * P
     st = read_step(out, 2)
     wf = st["walls/force"]
