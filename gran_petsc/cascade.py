@@ -1,17 +1,17 @@
 """One equilibrium at fixed walls: the run's method and the FIRE fallback, in which order.
 
 Used by every full solve: each load step (loading.Compaction) and the jammed state
-(jamming.jam).  -gran_step_start fire (default): FIRE first; method: the method first and
-FIRE when it fails; auto: as fire, but a Hertz load step whose start is well above jamming
-(-gran_lbfgs_z contacts per particle) starts with L-BFGS (skin -gran_lbfgs_skin), and FIRE
-goes on only when it fails; the method checks.  Hertz: FIRE follows the rearrangement to -gran_fallback_ftol, then the
-method polishes with at most -gran_polish_max_it iterations (default 0: FIRE from rest goes on
-to -gran_ftol, the method checks).  Nonlocal: FIRE on the coupled forces to -gran_ftol
-(-gran_fallback_nonlocal coupled; with -gran_polish_max_it > 0 to -gran_fallback_ftol and
-the method polishes), or first the Hertz equilibrium, solved as above (not LM's check where
-FIRE stopped short of it), and the coupled FIRE from it (hertz-first), and the method checks
-(not when FIRE stopped short: the step fails).  If a polish fails, FIRE converges to
--gran_ftol (3x -gran_fallback_max_it) and the method checks.
+(jamming.jam).  -gran_step_start fire: FIRE first; method: the method first and FIRE when it
+fails; auto (default): as fire, but a Hertz load step whose start is well above jamming
+(-gran_lbfgs_z contacts per particle) starts with L-BFGS (skin -gran_lbfgs_skin), FIRE going
+on only when it fails, and the method checks.  Hertz: FIRE follows the rearrangement to
+-gran_fallback_ftol, then the method polishes with at most -gran_polish_max_it iterations
+(default 0: FIRE from rest goes on to -gran_ftol, the method checks).  Nonlocal: FIRE on
+the coupled forces to -gran_ftol (-gran_fallback_nonlocal coupled; with -gran_polish_max_it
+> 0 to -gran_fallback_ftol and the method polishes), or first the Hertz equilibrium, solved
+as above (not LM's check where FIRE stopped short of it), and the coupled FIRE from it
+(hertz-first), and the method checks (not when FIRE stopped short: the step fails).  If a
+polish fails, FIRE converges to -gran_ftol (3x -gran_fallback_max_it) and the method checks.
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ class Cascade:
             res = (solve or solver.solve)()
             its += res.iterations
             if (res.converged or not retry
-                    or self.system.displacement_since_build() < 0.25 * self.system.margin):
+                    or self.system.list_drift() < 0.25 * self.system.margin):
                 break
             self.system.rebuild()
         built = self.system.rebuilds - builds0

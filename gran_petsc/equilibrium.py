@@ -339,7 +339,7 @@ class LevenbergMarquardt:
             for _ in range(tries):
                 Xt.copy(W)
                 W.axpy(1.0, s)
-                if sysm.displacement_since_build() > 0.25 * sysm.margin:
+                if sysm.list_drift() > 0.25 * sysm.margin:
                     break
                 ev = sysm.evaluate(W, frozen="frozen")
                 if not (ev.valid and ev.finite):
@@ -450,7 +450,7 @@ class LevenbergMarquardt:
                         if ratio > 1.25 and not clipped and not residual_merit:
                             self._extend(Xt, s, sysm.energy(Xt, frozen="frozen"))
                         Xt.copy(X)
-                        if sysm.displacement_since_build() > 0.25 * sysm.margin:
+                        if sysm.list_drift() > 0.25 * sysm.margin:
                             sysm.rebuild()   # keep the Verlet list valid as particles move
                         if clipped and ratio > 0.25:
                             f = 1.0 / 3.0   # the clip, not lambda, bounded this step

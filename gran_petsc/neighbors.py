@@ -43,8 +43,7 @@ def top_two(u: np.ndarray) -> np.ndarray:
 def drift(tops: np.ndarray) -> float:
     """Half the sum of the two largest displacements over all ranks, from each rank's
     top_two (rows): the list holds while this is below margin/2."""
-    t = np.sort(np.asarray(tops, float).ravel())
-    return 0.5 * float(t[-2:].sum()) if len(t) > 1 else 0.5 * float(t.sum())
+    return 0.5 * float(np.sort(np.asarray(tops, float).ravel())[-2:].sum())
 
 
 def find_pairs(x, r, petsc, n_owned, margin):

@@ -35,7 +35,7 @@ class Evaluation:
     g_max: float           # max |net force| on a particle (global)
     g_norm: float          # 2-norm of the net forces (global)
     finite: bool
-    valid: bool            # False: a particle left the Verlet skin; the list may miss contacts
+    valid: bool            # False: the list's drift passed half the skin; it may miss contacts
     f_floor: float         # force of an overlap of -gran_overlap_floor x R: counts as zero
     disp: np.ndarray       # [n_owned] displacements since the list build (FIRE reuses them)
 
@@ -209,7 +209,7 @@ class ParticleSystem:
     def wall_forces(self, ev: Evaluation) -> np.ndarray:
         return self.part.sum_array(self.contacts.wall_forces(ev.state, len(self.walls)))
 
-    def displacement_since_build(self) -> float:
+    def list_drift(self) -> float:
         """The list's drift at X (neighbors.py; the list holds below margin/2)."""
         return self.drift(self.contacts.nl.displacements(self.x_owned()))
 
