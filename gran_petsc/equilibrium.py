@@ -785,7 +785,8 @@ class Lbfgs:
             # only when that passes the skin (before: whenever the displacement passed
             # margin/2 - dmax, which a rearrangement does every few iterations)
             nl = sysm.contacts.nl
-            if sysm.drift(np.maximum(nl.displacements(xo), nl.displacements(xo + alpha * d))) \
+            # at a = 0 the evaluation's (X unchanged and the list not rebuilt since)
+            if sysm.drift(np.maximum(ev.disp, nl.displacements(xo + alpha * d))) \
                     > 0.5 * sysm.margin:
                 sysm.rebuild()
             accepted = False
