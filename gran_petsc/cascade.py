@@ -4,7 +4,8 @@ Used by every full solve: each load step (loading.Compaction) and the jammed sta
 (jamming.jam).  -gran_step_start fire: FIRE first; method: the method first and FIRE when it
 fails; auto (default): as fire, but a Hertz load step whose start is well above jamming
 (-gran_lbfgs_z contacts per particle) starts with L-BFGS (skin -gran_lbfgs_skin), FIRE going
-on only when it fails, and the method checks.  Hertz: FIRE follows the rearrangement to
+on only when it fails, and the method checks; so does the Hertz equilibrium that a nonlocal
+step solves first (hertz-first).  Hertz: FIRE follows the rearrangement to
 -gran_fallback_ftol, then the method polishes with at most -gran_polish_max_it iterations
 (default 0: FIRE from rest goes on to -gran_ftol, the method checks).  Nonlocal: FIRE on
 the coupled forces to -gran_ftol (-gran_fallback_nonlocal coupled; with -gran_polish_max_it
@@ -96,7 +97,7 @@ class Cascade:
         nl = self.system.nonlocal_model
         hertz = nl is None or not nl.active
         lb = None
-        if (self.lbfgs is not None and hertz and not start_only
+        if (self.lbfgs is not None and hertz
                 and self._contacts_per_particle() >= self.lbfgs_z):
             lb = self._lbfgs_first()
             if lb.converged:

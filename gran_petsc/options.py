@@ -32,11 +32,12 @@ GRAN_OPTIONS = {
                         "equilibrium, then FIRE on the coupled forces to -gran_ftol; the "
                         "method checks), method (the "
                         "method first, FIRE only when it fails) or auto (fire, but a Hertz "
-                        "step whose start has -gran_lbfgs_z contacts per particle starts with "
-                        "L-BFGS, skin -gran_lbfgs_skin, to -gran_ftol; FIRE as fire if it "
-                        "fails; the method checks)"),
-    "gran_lbfgs_z": ("8", "-gran_step_start auto: a Hertz load step starts with L-BFGS when "
-                     "its start (after the predictor) has at least this many force-carrying "
+                        "step, or a nonlocal step's Hertz-first stage, whose start has "
+                        "-gran_lbfgs_z contacts per particle starts with L-BFGS, skin "
+                        "-gran_lbfgs_skin, to -gran_ftol; FIRE as fire if it fails; the "
+                        "method checks)"),
+    "gran_lbfgs_z": ("8", "-gran_step_start auto: a Hertz load step (or hertz-first stage) "
+                     "starts with L-BFGS when its start (after the predictor) has at least this many force-carrying "
                      "particle contacts per particle (2 x pairs / particles); below, near "
                      "jamming, L-BFGS stalls"),
     "gran_lbfgs_skin": ("0.4", "-gran_step_start auto: the Verlet skin (mean radii) while "

@@ -410,8 +410,9 @@ def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
     """Newton-Krylov alone (the method first, no fallback) converges the step: its
     preconditioner K stays defined with particles that have fewer than three contacts
     (their 3x3 blocks are singular; ILU failed at once on them).  A load step started by
-    FIRE from the step's Hertz equilibrium (the default, hertz-first) or on the coupled forces
-    from the step's start (coupled), or polished by Newton-Krylov from FIRE's 1e-3
+    FIRE from the step's Hertz equilibrium (the default, hertz-first; that equilibrium by FIRE,
+    or by L-BFGS as -gran_step_start auto does at 8 contacts per particle, here at 0) or on
+    the coupled forces from the step's start (coupled), or polished by Newton-Krylov from FIRE's 1e-3
     (-gran_polish_max_it), reaches the same equilibrium.  When Newton-Krylov fails (here:
     crippled to one iteration, the method first), FIRE on the coupled forces (gamma_NL
     re-solved every 10th iteration and held between, or every iteration) or from the Hertz
@@ -433,8 +434,11 @@ def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
                         ("fb", crippled + coupled),
                         ("every1", crippled + coupled + ("-gran_fire_nl_every", "1")),
                         ("hertzfirst", crippled),
+                        ("lbfgs", ("-gran_lbfgs_z", "0", "-gran_log_stages")),
                         ("outer", crippled + ("-gran_fallback_nonlocal", "outer"))):
-        fb, _ = run_scene(tmp_path, scene, out=name, timeout=600, extra=extra)
+        fb, p = run_scene(tmp_path, scene, out=name, timeout=600, extra=extra)
+        if name == "lbfgs":
+            assert "stages: lbfgs to 1e-06" in p.stdout   # the Hertz-first stage's
         f = read_summary(fb)
         assert len(f) == 2 and all(float(row["residual"]) < 1e-6 for row in f)
         assert int(f[1]["newton_its"]) > int(r[1]["newton_its"])   # the fallback did the work
@@ -579,6 +583,12 @@ def _compacted_scene(final_density, steps):
                      steps, NONLOCAL)
 
 
+# the hold tests follow the coupled FIRE from FIRE's Hertz equilibrium: L-BFGS (the default
+# there, -gran_step_start auto) lands on another Hertz equilibrium close by, from which the
+# every-iteration reference ends 9e-5 away in p_top (two contacts of 25,327 differ)
+HOLD_OPTS = ("-gran_log_stages", "-gran_max_cuts", "0", "-gran_step_start", "fire")
+
+
 def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
     """The 5,000-sphere nonlocal study's equilibrium at rho 0.8568 (its step 79) and its next
     increment: the coupled FIRE from the step's Hertz equilibrium, holding gamma_NL for 10
@@ -587,7 +597,7 @@ def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
     gamma_NL solved at every iteration gives, on 2 ranks and on 1.  The punch forces balance
     (frictionless walls)."""
     scene = _compacted_scene(0.8598776335656, 1)
-    stages = ("-gran_log_stages", "-gran_max_cuts", "0")
+    stages = HOLD_OPTS
     out, p = run_scene(tmp_path, scene, np_=2, extra=stages, timeout=600)
     assert "fire: gamma_NL held 5 iterations" in p.stdout
     ref, p1 = run_scene(tmp_path, scene, np_=2, out="every1", timeout=600,
@@ -613,7 +623,7 @@ def test_held_gamma_nl_without_lag_needs_no_halving_in_a_compacted_bed(tmp_path)
     and the step converges to the equilibrium that gamma_NL solved at every iteration
     gives (angles: 884 iterations where frozen took 3,126)."""
     scene = _compacted_scene(0.8598776335656, 1)
-    stages = ("-gran_log_stages", "-gran_max_cuts", "0")
+    stages = HOLD_OPTS
     ref, _ = run_scene(tmp_path, scene, np_=2, out="every1", timeout=600,
                        extra=stages + ("-gran_fire_nl_every", "1"))
     ref_rows = read_summary(ref)
@@ -636,7 +646,8 @@ def test_loose_gamma_nl_far_from_balance_ends_at_the_same_equilibrium(tmp_path):
     re-solved every iteration: the same iterations and equilibrium with half the sweeps or
     fewer (2,808 -> 1,184 in step 0)."""
     scene = _compacted_scene(0.8598776335656, 1)
-    opts = ("-gran_max_cuts", "0", "-gran_fire_nl_every", "1")
+    # from L-BFGS's Hertz equilibrium the two end on two equilibria 9e-5 apart (HOLD_OPTS)
+    opts = ("-gran_max_cuts", "0", "-gran_fire_nl_every", "1", "-gran_step_start", "fire")
     out, _ = run_scene(tmp_path, scene, np_=2, timeout=600, extra=opts)
     ref, _ = run_scene(tmp_path, scene, np_=2, out="tight", timeout=600,
                        extra=opts + ("-gran_fire_nl_rtol", "0"))
@@ -666,7 +677,7 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
     again after 3,500 iterations and took 4,020)."""
     rho1 = 0.8598776335656
     scene = _compacted_scene(1 / (2 / rho1 - 1 / 0.8567638032), 2)
-    stages = ("-gran_log_stages", "-gran_max_cuts", "0")
+    stages = HOLD_OPTS
     ref, p = run_scene(tmp_path, scene, np_=2, out="ref", extra=stages, timeout=600)
     assert p.stdout.count("fire: gamma_NL held 5 iterations") == 1
     out = tmp_path / "part"
