@@ -37,9 +37,9 @@ GRAN_OPTIONS = {
                         "-gran_lbfgs_skin, to -gran_ftol; FIRE as fire if it fails; the "
                         "method checks)"),
     "gran_lbfgs_z": ("8", "-gran_step_start auto: a Hertz load step (or hertz-first stage) "
-                     "starts with L-BFGS when its start (after the predictor) has at least this many force-carrying "
-                     "particle contacts per particle (2 x pairs / particles); below, near "
-                     "jamming, L-BFGS stalls"),
+                     "starts with L-BFGS when its start (after the predictor) has at least "
+                     "this many force-carrying particle contacts per particle (2 x pairs / "
+                     "particles); below, near jamming, L-BFGS stalls"),
     "gran_lbfgs_skin": ("0.4", "-gran_step_start auto: the Verlet skin (mean radii) while "
                         "L-BFGS starts a step (it moves particles up to 0.05 R per iteration; "
                         "with 0.2 it rebuilds the list every few iterations)"),
