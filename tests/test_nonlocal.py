@@ -413,8 +413,8 @@ def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
     FIRE from the step's Hertz equilibrium (the default, hertz-first; that equilibrium by FIRE,
     or by L-BFGS as -gran_step_start auto does at 8 contacts per particle, here at 0) or on
     the coupled forces from the step's start (coupled), or polished by Newton-Krylov from
-    FIRE's 1e-3 (-gran_polish_max_it), reaches the same equilibrium.  When Newton-Krylov fails (here:
-    crippled to one iteration, the method first), FIRE on the coupled forces (gamma_NL
+    FIRE's 1e-3 (-gran_polish_max_it), reaches the same equilibrium.  When Newton-Krylov
+    fails (here: crippled to one iteration, the method first), FIRE on the coupled forces (gamma_NL
     re-solved every 10th iteration and held between, or every iteration) or from the Hertz
     equilibrium converges to the same equilibrium.  Frozen FIRE
     solves alternating with gamma_NL solves (outer) converge to a coupled equilibrium too,
