@@ -587,26 +587,36 @@ def _compacted_scene(final_density, steps):
 # there, -gran_step_start auto) lands on another Hertz equilibrium close by, from which the
 # every-iteration reference ends 9e-5 away in p_top (two contacts of 25,327 differ)
 HOLD_OPTS = ("-gran_log_stages", "-gran_max_cuts", "0", "-gran_step_start", "fire")
+RHO1 = 0.8598776335656   # the compacted bed's next increment (the study's step 80)
 
 
-def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
+@pytest.fixture(scope="module")
+def every1(tmp_path_factory):
+    """The compacted bed's step with gamma_NL solved at every coupled FIRE iteration: the
+    reference of the hold tests below, run once for them all (summary rows, stdout)."""
+    tmp = tmp_path_factory.mktemp("compacted_every1")
+    out, p = run_scene(tmp, _compacted_scene(RHO1, 1), np_=2, out="every1", timeout=600,
+                       extra=HOLD_OPTS + ("-gran_fire_nl_every", "1"))
+    return read_summary(out), p.stdout
+
+
+def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path, every1):
     """The 5,000-sphere nonlocal study's equilibrium at rho 0.8568 (its step 79) and its next
     increment: the coupled FIRE from the step's Hertz equilibrium, holding gamma_NL for 10
     iterations, grows an oscillation that FIRE does not damp (the study's step 80 failed at
     every increment cut); the hold halves and the step converges to the equilibrium that
     gamma_NL solved at every iteration gives, on 2 ranks and on 1.  The punch forces balance
     (frictionless walls)."""
-    scene = _compacted_scene(0.8598776335656, 1)
+    scene = _compacted_scene(RHO1, 1)
     stages = HOLD_OPTS
     out, p = run_scene(tmp_path, scene, np_=2, extra=stages, timeout=600)
     assert "fire: gamma_NL held 5 iterations" in p.stdout
-    ref, p1 = run_scene(tmp_path, scene, np_=2, out="every1", timeout=600,
-                        extra=stages + ("-gran_fire_nl_every", "1"))
-    assert "fire: gamma_NL held" not in p1.stdout
+    ref_rows, ref_stdout = every1
+    assert "fire: gamma_NL held" not in ref_stdout
     # one rank: the halving is decided on global norms, so it happens there too, same result
     one, p2 = run_scene(tmp_path, scene, np_=1, out="np1", timeout=600, extra=stages)
     assert "fire: gamma_NL held 5 iterations" in p2.stdout
-    rows, ref_rows, one_rows = read_summary(out), read_summary(ref), read_summary(one)
+    rows, one_rows = read_summary(out), read_summary(one)
     assert len(rows) == len(ref_rows) == len(one_rows) == 2
     for a, b, c in zip(ref_rows, rows, one_rows):
         for r in (b, c):
@@ -616,17 +626,15 @@ def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path):
                 assert float(r[key]) == pytest.approx(float(a[key]), rel=1e-5), key
 
 
-def test_held_gamma_nl_without_lag_needs_no_halving_in_a_compacted_bed(tmp_path):
+def test_held_gamma_nl_without_lag_needs_no_halving_in_a_compacted_bed(tmp_path, every1):
     """The compacted bed above with gamma_NL swept once per held iteration
     (-gran_fire_nl_held sweep), or solved at every iteration at the last solve's angles
     (angles), instead of frozen: the held feedback no longer lags, so the hold of 10 stays
     and the step converges to the equilibrium that gamma_NL solved at every iteration
     gives (angles: 884 iterations where frozen took 3,126)."""
-    scene = _compacted_scene(0.8598776335656, 1)
+    scene = _compacted_scene(RHO1, 1)
     stages = HOLD_OPTS
-    ref, _ = run_scene(tmp_path, scene, np_=2, out="every1", timeout=600,
-                       extra=stages + ("-gran_fire_nl_every", "1"))
-    ref_rows = read_summary(ref)
+    ref_rows = every1[0]
     for mode in ("sweep", "angles"):
         out, p = run_scene(tmp_path, scene, np_=2, out=mode, timeout=600,
                            extra=stages + ("-gran_fire_nl_held", mode))
@@ -640,18 +648,15 @@ def test_held_gamma_nl_without_lag_needs_no_halving_in_a_compacted_bed(tmp_path)
                 assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5), (mode, key)
 
 
-def test_loose_gamma_nl_far_from_balance_ends_at_the_same_equilibrium(tmp_path):
+def test_loose_gamma_nl_far_from_balance_ends_at_the_same_equilibrium(tmp_path, every1):
     """-gran_fire_nl_rtol: the coupled FIRE's gamma_NL solves stop at max(TOL2, rtol x the
     coupled residual), the balance is checked at TOL2.  On the compacted bed, gamma_NL
-    re-solved every iteration: the same iterations and equilibrium with half the sweeps or
-    fewer (2,808 -> 1,184 in step 0)."""
-    scene = _compacted_scene(0.8598776335656, 1)
+    re-solved every iteration (the hold tests' reference, at the default rtol): the same
+    iterations and equilibrium with half the sweeps or fewer (2,808 -> 1,184 in step 0)."""
     # from L-BFGS's Hertz equilibrium the two end on two equilibria 9e-5 apart (HOLD_OPTS)
-    opts = ("-gran_max_cuts", "0", "-gran_fire_nl_every", "1", "-gran_step_start", "fire")
-    out, _ = run_scene(tmp_path, scene, np_=2, timeout=600, extra=opts)
-    ref, _ = run_scene(tmp_path, scene, np_=2, out="tight", timeout=600,
-                       extra=opts + ("-gran_fire_nl_rtol", "0"))
-    rows, ref_rows = read_summary(out), read_summary(ref)
+    ref, _ = run_scene(tmp_path, _compacted_scene(RHO1, 1), np_=2, out="tight", timeout=600,
+                       extra=HOLD_OPTS + ("-gran_fire_nl_every", "1", "-gran_fire_nl_rtol", "0"))
+    rows, ref_rows = every1[0], read_summary(ref)
     assert len(rows) == len(ref_rows) == 2
     for a, b in zip(ref_rows, rows):
         assert float(b["residual"]) < 1e-6
@@ -675,8 +680,7 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
     run stopped after step 1 and resumed does step 2 as the uninterrupted run does (held 5,
     1,224 iterations; resumed at the option's 10, with code of 2026-12-16 morning, it halved
     again after 3,500 iterations and took 4,020)."""
-    rho1 = 0.8598776335656
-    scene = _compacted_scene(1 / (2 / rho1 - 1 / 0.8567638032), 2)
+    scene = _compacted_scene(1 / (2 / RHO1 - 1 / 0.8567638032), 2)
     stages = HOLD_OPTS
     ref, p = run_scene(tmp_path, scene, np_=2, out="ref", extra=stages, timeout=600)
     assert p.stdout.count("fire: gamma_NL held 5 iterations") == 1
@@ -686,8 +690,9 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
                        env=dict(ENV, GRAN_PETSC_FAULT="0,2"))
     assert p.returncode != 0 and "injected fault" in p.stderr
     assert "fire: gamma_NL held 5 iterations" in p.stdout
-    swept = tmp_path / "swept"
+    swept, reset = tmp_path / "swept", tmp_path / "reset"
     shutil.copytree(out, swept)
+    shutil.copytree(out, reset)
     p = gran("run", tmp_path / "scene.toml", "--out", out, "--resume", *stages, np_=2,
              timeout=600)
     assert "resuming" in p.stdout and "gamma_NL held" not in p.stdout
@@ -708,12 +713,13 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
     assert float(c[2]["residual"]) < 1e-6
     for key in ("p_top", "p_wall", "z_mean"):
         assert float(c[2][key]) == pytest.approx(float(a[2][key]), rel=1e-5), key
-    # -gran_fire_nl_hold_start reset: each solve starts at 10 again (step 2 from 10, where it
-    # halves to 5 again: "held 5" twice, where the carried run's step 2 starts at 5 and keeps
-    # it; the checkpoint says 10) and ends at equilibria close to the carried run's
-    reset, p = run_scene(tmp_path, scene, np_=2, out="reset", timeout=600,
-                         extra=stages + ("-gran_fire_nl_hold_start", "reset"))
-    assert p.stdout.count("fire: gamma_NL held 5 iterations") == 2
+    # -gran_fire_nl_hold_start reset: each solve starts at 10 again, so steps 0-1 are the
+    # carried run's (both start them at 10) and a resume after step 1 is that run: step 2
+    # from 10, where it halves to 5 again, where the carried run's step 2 starts at 5 and
+    # keeps it; the checkpoint says 10; it ends at an equilibrium close to the carried run's
+    p = gran("run", tmp_path / "scene.toml", "--out", reset, "--resume", *stages,
+             "-gran_fire_nl_hold_start", "reset", np_=2, timeout=600)
+    assert p.stdout.count("fire: gamma_NL held 5 iterations") == 1
     assert _checkpoint_attrs(reset)["fire_nl_hold"] == 10
     d = read_summary(reset)
     assert len(d) == 3

@@ -32,10 +32,18 @@ def _check_readable(out):
     return steps
 
 
-def test_kill_and_resume_gives_the_same_run(tmp_path):
+@pytest.fixture(scope="module")
+def ref12(tmp_path_factory):
+    """SCENE run uninterrupted on one rank: the reference of the resume tests below."""
+    tmp = tmp_path_factory.mktemp("ref12")
+    (tmp / "s.toml").write_text(SCENE)
+    gran("run", tmp / "s.toml", "--out", tmp / "ref", timeout=600)
+    return tmp / "ref"
+
+
+def test_kill_and_resume_gives_the_same_run(tmp_path, ref12):
     (tmp_path / "s.toml").write_text(SCENE)
-    ref = tmp_path / "ref"
-    gran("run", tmp_path / "s.toml", "--out", ref, timeout=600)
+    ref = ref12
     out = tmp_path / "part"
     rng = random.Random(4)
     p = subprocess.Popen([GRAN, "run", tmp_path / "s.toml", "--out", out], env=ENV,
@@ -197,14 +205,16 @@ def test_killed_in_the_critical_zone_resumes_in_it(tmp_path):
 
 
 @pytest.mark.parametrize("np_", [1, 2])
-def test_resume_without_the_step_files_keeps_the_displacement_origin(tmp_path, np_):
+def test_resume_without_the_step_files_keeps_the_displacement_origin(tmp_path, np_, ref12):
     """The checkpoint carries step 0's positions: a folder left with run.json, the scene,
     summary.csv and the checkpoint (step files deleted for disk, or remade from
     bench/paper_study.py's resume/) resumes, with the displacements still measured from step
     0, not from the resumed state."""
     (tmp_path / "s.toml").write_text(SCENE)
-    ref = tmp_path / "ref"
-    gran("run", tmp_path / "s.toml", "--out", ref, np_=np_, timeout=600)
+    ref = ref12
+    if np_ > 1:
+        ref = tmp_path / "ref"
+        gran("run", tmp_path / "s.toml", "--out", ref, np_=np_, timeout=600)
     out = tmp_path / "part"
     cmd = [GRAN, "run", str(tmp_path / "s.toml"), "--out", str(out)]
     if np_ > 1:
