@@ -122,8 +122,8 @@ class Equilibrium:
         return self._check(it)[0]
 
     def _check(self, it):
-        """(1 converged, 0 go on, -1 not finite, -2 out of iterations; the force residual)
-        at the solver's current solution."""
+        """(1 converged, 0 go on, -1 not finite, -2 out of iterations; the force residual;
+        the evaluation) at the solver's current solution."""
         ev = self.system.evaluate(self.solver.getSolution())
         res = ev.residual
         if self.monitor:
@@ -132,12 +132,12 @@ class Equilibrium:
                             f"mean force {ev.f_mean:.3e} N  max net force {ev.g_max:.3e} N"
                             + (f"  lambda {lam:.1e}" if lam is not None else ""))
         if not np.isfinite(res):
-            return -1, res
+            return -1, res, ev
         if res < self.ftol or (ev.valid and ev.f_mean < self.f_unloaded):
-            return 1, res
+            return 1, res, ev
         if it >= self.max_it:
-            return -2, res
-        return 0, res
+            return -2, res, ev
+        return 0, res, ev
 
     def _snes_test(self, snes, it, _norms):
         r = self._reason(it)
@@ -606,13 +606,16 @@ class Fire:
                     sysm.nl_frozen = self.nl_held if it % lag else False
                 if rtol and it:
                     nlm.loose = max(1.0, rtol * res)   # the last iteration's residual
-                r, res = eq._check(it)
+                # the check's evaluation is this iteration's: x does not move before the
+                # step (a second evaluate() was a cache hit that still cost a halo gather
+                # and a reduction)
+                r, res, ev = eq._check(it)
                 if r == 1 and (sysm.nl_frozen or (rtol and nlm.loose > 1.0)):
                     # the balance counts with gamma_NL solved at x, to TOL2
                     sysm.nl_frozen = False
                     if rtol:
                         nlm.tighten()
-                    r, res = eq._check(it)
+                    r, res, ev = eq._check(it)
                 if r != 0:
                     return r == 1, STOP_REASON[r], it, 0
                 if lag > 1 and not sysm.nl_frozen:
@@ -627,7 +630,6 @@ class Fire:
                     # often converges fast after a restart (40,000 spheres, one step: 11,069
                     # iterations against 22,961; bench/README.md "FIRE restarted from rest")
                     v, dt, alpha, n_pos = self._at_rest(sysm.n_owned, dt0)
-                ev = sysm.evaluate()
                 if self.mass == "stiffness":
                     m = self._masses(ev, kbar)
                 f = -ev.grad
