@@ -383,10 +383,9 @@ class LevenbergMarquardt:
         try:
             it = 0
             while True:
-                r = eq._reason(it)
+                r, _, ev = eq._check(it)     # at X: this iteration's evaluation
                 if r != 0:
                     return r == 1, STOP_REASON[r], it, lin
-                ev = sysm.evaluate(X)
                 g.setArray(ev.grad.ravel())
                 U = sysm.energy(X, frozen="frozen")
                 K = sysm.assemble(X, eq.shift)
@@ -751,10 +750,9 @@ class Lbfgs:
         U = None          # energy at X, carried over from the accepted trial point
         it = 0
         while True:
-            r = eq._reason(it)
+            r, _, ev = eq._check(it)     # its evaluation is this iteration's (as in FIRE)
             if r != 0:
                 return r == 1, STOP_REASON[r], it, 0
-            ev = sysm.evaluate()
             g = ev.grad.copy()
             if U is None:
                 U = sysm.energy()
