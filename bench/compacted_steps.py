@@ -15,8 +15,6 @@ the iterations and p_top of the last step; OUT holds the run and its log.
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -25,31 +23,17 @@ import common
 RHO0, RHO1 = 0.8567638032, 0.8598776335656   # the compacted bed, its next increment
 
 
-def scene(bed: str, steps: int) -> str:
+def write_scene(path: Path, bed: str, steps: int) -> Path:
     if bed == "compacted":
         # one step: RHO1 itself (the hold tests' scene), not its round trip through 1/rho
         final = RHO1 if steps == 1 else 1 / (1 / RHO0 - steps * (1 / RHO0 - 1 / RHO1))
-        path, radius, height = (common.ROOT / "tests" / "data" / "bed_compacted_5000.csv",
-                                2.5, 2.4316308947134724)
-        bottom = -2.7755575615628914e-17
+        kw = dict(bed_file=common.ROOT / "tests" / "data" / "bed_compacted_5000.csv",
+                  die_radius=2.5, height=2.4316308947134724, bottom=-2.7755575615628914e-17,
+                  final_density=final)
     else:
-        path, radius, height, final, bottom = common.BED500, 1.0, common.BED500_HEIGHT, 0.74, 0.0
-    return f"""[material]
-E = 7000.0
-nu = 0.35
-[particles]
-file = "{path}"
-max_overlap = 0.5
-[die]
-radius = {radius!r}
-bottom = {bottom!r}
-height = {height!r}
-final_density = {final!r}
-[load]
-steps = {steps}
-[model]
-contact = "nonlocal"
-"""
+        kw = dict(bed_file=common.BED500, die_radius=1.0, height=common.BED500_HEIGHT,
+                  final_density=0.74)
+    return common.write_scene(path, steps=steps, contact="nonlocal", **kw)
 
 
 def main() -> int:
@@ -64,22 +48,14 @@ def main() -> int:
     ap.add_argument("--repo", type=Path, help="run this checkout's gran_petsc instead")
     args = ap.parse_args(argv)
     steps = args.steps or (10 if args.bed == "compacted" else 4)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "scene.toml").write_text(scene(args.bed, steps))
-    env = dict(os.environ, **common.MPI_ENV)
-    if args.repo:
-        env["PYTHONPATH"] = str(args.repo.resolve())
-    cmd = [common.CLI, "run", str(args.out / "scene.toml"), "--out", str(args.out / "run"),
-           "--overwrite", "-gran_log_stages", *opts]
-    if args.np_ > 1:
-        cmd = ["mpirun", "-n", str(args.np_), *cmd]
-    # cwd outside the checkout: the venv's editable install must not shadow --repo
-    with open(args.out / "run.log", "w") as log:
-        p = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd="/")
-    if p.returncode != 0:
-        print(f"compacted_steps: gran-petsc exited {p.returncode}, see {args.out / 'run.log'}",
+    scene = write_scene(args.out / "scene.toml", args.bed, steps)
+    env = {"PYTHONPATH": str(args.repo.resolve())} if args.repo else None
+    res = common.run_cli(scene, args.out / "run", ("-gran_log_stages", *opts), np_=args.np_,
+                         timeout=7200, log=args.out / "run.log", extra_env=env)
+    if res["rc"] != 0:
+        print(f"compacted_steps: gran-petsc exited {res['rc']}, see {args.out / 'run.log'}",
               file=sys.stderr)
-        return p.returncode
+        return res["rc"]
     rows = common.read_summary(args.out / "run")
     log = (args.out / "run.log").read_text()
     print(f"{args.out}: steps 0-{steps} {sum(r['seconds'] for r in rows):.2f} s, "
