@@ -587,7 +587,8 @@ def _compacted_scene(final_density, steps):
 # there, -gran_step_start auto) lands on another Hertz equilibrium close by, from which the
 # every-iteration reference ends 9e-5 away in p_top (two contacts of 25,327 differ)
 HOLD_OPTS = ("-gran_log_stages", "-gran_max_cuts", "0", "-gran_step_start", "fire")
-RHO1 = 0.8598776335656   # the compacted bed's next increment (the study's step 80)
+RHO0 = 0.8567638032     # the compacted bed (the study's step 79)
+RHO1 = 0.8598776335656   # its next increment (the study's step 80)
 
 
 @pytest.fixture(scope="module")
@@ -680,7 +681,7 @@ def test_resume_goes_on_with_the_halved_hold(tmp_path):
     run stopped after step 1 and resumed does step 2 as the uninterrupted run does (held 5,
     1,224 iterations; resumed at the option's 10, with code of 2026-12-16 morning, it halved
     again after 3,500 iterations and took 4,020)."""
-    scene = _compacted_scene(1 / (2 / RHO1 - 1 / 0.8567638032), 2)
+    scene = _compacted_scene(1 / (2 / RHO1 - 1 / RHO0), 2)
     stages = HOLD_OPTS
     ref, p = run_scene(tmp_path, scene, np_=2, out="ref", extra=stages, timeout=600)
     assert p.stdout.count("fire: gamma_NL held 5 iterations") == 1
