@@ -19,6 +19,7 @@ import shlex
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +30,11 @@ WORK = BENCH / "work"
 RESULTS = BENCH / "results"
 PY = str(ROOT / ".venv" / "bin" / "python")
 CLI = str(ROOT / ".venv" / "bin" / "gran-petsc")
-BED500 = ROOT / "tests" / "data" / "bed_jammed_500.csv"
-BED500_HEIGHT = 2.100134408602151
+DATA = ROOT / "tests" / "data"
+# the committed beds' dies (radius, bottom, height; rho where known), by file stem
+BEDS = tomllib.loads((DATA / "beds.toml").read_text())
+BED500 = DATA / "bed_jammed_500.csv"
+BED500_HEIGHT = BEDS["bed_jammed_500"]["height"]
 R_PAPER = 0.125          # mm
 DIE_RADIUS_40K = 5.0     # mm: the paper's 40,000 spheres in a 10 mm die
 

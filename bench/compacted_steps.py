@@ -20,16 +20,16 @@ from pathlib import Path
 
 import common
 
-RHO0, RHO1 = 0.8567638032, 0.8598776335656   # the compacted bed, its next increment
+BED = common.BEDS["bed_compacted_5000"]
+RHO0, RHO1 = BED["rho"], BED["next_rho"]   # the compacted bed, its next increment
 
 
 def write_scene(path: Path, bed: str, steps: int) -> Path:
     if bed == "compacted":
         # one step: RHO1 itself (the hold tests' scene), not its round trip through 1/rho
         final = RHO1 if steps == 1 else 1 / (1 / RHO0 - steps * (1 / RHO0 - 1 / RHO1))
-        kw = dict(bed_file=common.ROOT / "tests" / "data" / "bed_compacted_5000.csv",
-                  die_radius=2.5, height=2.4316308947134724, bottom=-2.7755575615628914e-17,
-                  final_density=final)
+        kw = dict(bed_file=common.DATA / "bed_compacted_5000.csv", die_radius=BED["radius"],
+                  height=BED["height"], bottom=BED["bottom"], final_density=final)
     else:
         kw = dict(bed_file=common.BED500, die_radius=1.0, height=common.BED500_HEIGHT,
                   final_density=0.74)

@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import petsc4py
@@ -22,7 +23,10 @@ ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIR
            OMPI_MCA_mpi_yield_when_idle="1")
 
 
-BED500 = ROOT / "tests" / "data" / "bed_jammed_500.csv"
+DATA = ROOT / "tests" / "data"
+BED500 = DATA / "bed_jammed_500.csv"
+# the committed beds' dies (radius, bottom, height; rho where known), by file stem
+BEDS = tomllib.loads((DATA / "beds.toml").read_text())
 
 # a generated 64-sphere bed jammed by the punch (14 punch steps, ~2 s)
 JAM_SCENE = """
@@ -62,9 +66,17 @@ steps = {steps}
 """ + tail
 
 
+def bed_scene(name, final_density, steps, tail=""):
+    """The committed bed tests/data/<name>.csv in its die (tests/data/beds.toml; see
+    die_scene)."""
+    d = BEDS[name]
+    return die_scene(DATA / f"{name}.csv", d["radius"], d["bottom"], d["height"],
+                     final_density, steps, tail)
+
+
 def bed500_scene(final_density, steps, tail=""):
     """The committed jammed 500-sphere bed in its die (see die_scene)."""
-    return die_scene(BED500, 1.0, 0.0, 2.100134408602151, final_density, steps, tail)
+    return bed_scene("bed_jammed_500", final_density, steps, tail)
 
 
 def gran(*args, np_=1, timeout=300, check=True, cwd=None):

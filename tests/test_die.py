@@ -10,10 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import JAM_SCENE, die_scene, read_step, read_summary, run_scene
+from conftest import JAM_SCENE, bed_scene, read_step, read_summary, run_scene
 
-BED = Path(__file__).parent / "data" / "bed_500_rho072.csv"
-SCENE = die_scene(BED, 1.0, 0.0, 1.8084490740740744, 0.726, 3, """[solver]
+SCENE = bed_scene("bed_500_rho072", 0.726, 3, """[solver]
 tolerance = 1e-8
 """)
 

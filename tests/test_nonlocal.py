@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import (BED500, ENV, GRAN, bed500_scene, die_scene, gran, read_step, read_summary,
-                      run_scene)
+from conftest import (BED500, BEDS, ENV, GRAN, bed500_scene, bed_scene, die_scene, gran, read_step,
+                      read_summary, run_scene)
 from mpi4py import MPI
 from scipy.optimize import brentq, fsolve
 
@@ -490,9 +490,7 @@ def test_newton_krylov_preconditioner_survives_singular_blocks(tmp_path):
     every Newton-Krylov solve failed before its first iteration and FIRE did all the work,
     unseen (until -gran_jfnk_pc_shift).  Without the shift this bed still fails: it does hold
     such a block."""
-    bed = Path(__file__).parent / "data" / "bed_jammed_1000.csv"
-    scene = die_scene(bed, 1.462008869106433, -1.3877787807814457e-17, 2.0649957397798664,
-                      0.59, 1, NONLOCAL)
+    scene = bed_scene("bed_jammed_1000", 0.59, 1, NONLOCAL)
     alone = ("-gran_step_start", "method", "-gran_fallback", "none", "-gran_max_cuts", "0",
              "-gran_log_stages")
     out, p = run_scene(tmp_path, scene, extra=alone, timeout=300)
@@ -578,17 +576,15 @@ def test_hold_watch_tells_a_growing_oscillation_from_a_transient():
 
 def _compacted_scene(final_density, steps):
     """The 5,000-sphere nonlocal study's equilibrium at rho 0.8568 (its step 79) in its die."""
-    bed = Path(__file__).parent / "data" / "bed_compacted_5000.csv"
-    return die_scene(bed, 2.5, -2.7755575615628914e-17, 2.4316308947134724, final_density,
-                     steps, NONLOCAL)
+    return bed_scene("bed_compacted_5000", final_density, steps, NONLOCAL)
 
 
 # the hold tests follow the coupled FIRE from FIRE's Hertz equilibrium: L-BFGS (the default
 # there, -gran_step_start auto) lands on another Hertz equilibrium close by, from which the
 # every-iteration reference ends 9e-5 away in p_top (two contacts of 25,327 differ)
 HOLD_OPTS = ("-gran_log_stages", "-gran_max_cuts", "0", "-gran_step_start", "fire")
-RHO0 = 0.8567638032     # the compacted bed (the study's step 79)
-RHO1 = 0.8598776335656   # its next increment (the study's step 80)
+RHO0 = BEDS["bed_compacted_5000"]["rho"]        # the compacted bed (the study's step 79)
+RHO1 = BEDS["bed_compacted_5000"]["next_rho"]   # its next increment (the study's step 80)
 
 
 @pytest.fixture(scope="module")

@@ -15,24 +15,10 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import ROOT, gran
+from conftest import bed500_scene, gran
 from gran_petsc.xdmf import BLOCKS, read_steps, side_file, step_file, write_xdmf
 
-SCENE = f"""
-[material]
-E = 7000.0
-nu = 0.35
-[particles]
-file = "{ROOT / 'tests' / 'data' / 'bed_jammed_500.csv'}"
-max_overlap = 0.5
-[die]
-radius = 1.0
-bottom = 0.0
-height = 2.100134408602151
-final_density = 0.64
-[load]
-steps = 3
-"""
+SCENE = bed500_scene(0.64, 3)
 
 HAVE_PARAVIEW = shutil.which("pvbatch") is not None and shutil.which("xvfb-run") is not None
 needs_paraview = pytest.mark.skipif(
