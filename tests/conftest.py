@@ -16,7 +16,13 @@ import pytest  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
 GRAN = str(VENV_BIN / "gran-petsc")
-ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
+# The variables of an MPI job this process is in (petsc4py.init above made it an MPI
+# singleton; the pytest-xdist workers inherit the controller's): an mpirun that sees them
+# exits 1 without a word.
+_JOB = ("PMIX_", "OMPI_MCA_ess", "OMPI_MCA_pmix", "OMPI_MCA_orte_", "OMPI_COMMAND",
+        "OMPI_APP_CTX_")
+ENV = dict({k: v for k, v in os.environ.items() if not k.startswith(_JOB)},
+           OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
            OMPI_MCA_rmaps_base_oversubscribe="1", OMP_NUM_THREADS="1",
            OPENBLAS_NUM_THREADS="1",
            # 3 ranks on 2 cores (invariance tests): do not busy-poll while waiting
@@ -148,3 +154,15 @@ def planes_box(lo, hi, moving=None):
                        f"normal = {n}{disp}\n")
             k += 1
     return "\n".join(out)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(items):
+    """Under pytest-xdist (`./run tests` runs two workers, --dist loadgroup): the tests that
+    share a module-scoped fixture (one expensive run) go to one worker, so the run is made
+    once, not once per worker."""
+    for item in items:
+        defs = getattr(item, "_fixtureinfo", None)
+        defs = defs.name2fixturedefs if defs else {}
+        if any(d[-1].scope == "module" for d in defs.values() if d):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
