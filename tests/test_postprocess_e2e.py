@@ -208,6 +208,60 @@ def test_comparison_mode_uses_hertz_constants(run_dir, tmp_path):
         assert (out / name).stat().st_size > 5000
 
 
+def _as_nonlocal(run_dir, dst, factor, nu=None):
+    """A copy of the Hertz run marked nonlocal, pressures times factor(rho); nu rewritten."""
+    shutil.copytree(run_dir, dst, ignore=shutil.ignore_patterns("figures"))
+    with h5py.File(dst / "results.h5", "r+") as h:
+        h.attrs["scene"] = str(h.attrs["scene"]) + '[model]\ncontact = "nonlocal"\n'
+        if nu is not None:
+            h["materials/nu"][...] = nu
+    rows = _rows(dst / "summary.csv")
+    for r in rows:
+        for c in ("p_top", "p_bottom", "p_wall"):
+            r[c] = str(float(r[c]) * factor(float(r["rho"])))
+    with open(dst / "summary.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return dst
+
+
+def test_hertz_constants_scale_with_the_plane_strain_modulus(run_dir, tmp_path):
+    """A nonlocal run at nu 0.45 against a Hertz run at nu 0.35: Hertz pressures of one bed
+    scale by E/(1 - nu^2) (test_die.py), so the reference's K_H is scaled by
+    (1 - 0.35^2)/(1 - 0.45^2) = 1.1003 and beta_H kept.  Then a nu 0.45 response that is the
+    nu 0.35 one times that factor has K_NL times the factor and the same beta_NL: the
+    nonlocal term does not absorb the modulus."""
+    s = (1 - 0.35**2) / (1 - 0.45**2)
+    extra = lambda r: 1.0 + 2.0 * (r - 0.6)   # noqa: E731
+    nl35 = _as_nonlocal(run_dir, tmp_path / "nl35", extra)
+    nl45 = _as_nonlocal(run_dir, tmp_path / "nl45", lambda r: s * extra(r), nu=0.45)
+    out = tmp_path / "cmp"
+    p = _pp(run_dir, nl35, nl45, "--out", out, "--rho", "0.62,0.66")
+    assert p.returncode == 0, p.stderr
+    pres = _rows(out / "fit_pressure.csv")
+
+    def value(run, par, col):
+        law = "Eq. 6 (Hertz)" if run == "hertz" else "Eq. 6 (nonlocal)"
+        hit = [r for r in pres if r["run"] == run and r["parameter"] == par
+               and r["pressure"] == col and r["law"] == law]
+        assert len(hit) == 1, (run, par, col, hit)
+        return float(hit[0]["value"])
+
+    for col in ("p_top", "p_bottom", "p_wall"):
+        kh = value("hertz", "K_H", col)
+        assert value("nl35", "K_H", col) == pytest.approx(kh, rel=1e-9)
+        assert value("nl45", "K_H", col) == pytest.approx(s * kh, rel=1e-9)
+        assert value("nl45", "beta_H", col) == pytest.approx(value("hertz", "beta_H", col),
+                                                             rel=1e-12)
+        assert value("nl45", "K_NL", col) == pytest.approx(s * value("nl35", "K_NL", col),
+                                                           rel=1e-4)
+        assert value("nl45", "beta_NL", col) == pytest.approx(value("nl35", "beta_NL", col),
+                                                              rel=1e-4)
+    md = (out / "summary.md").read_text()
+    assert "K_H, beta_H from Hertz run hertz, K_H x 1.1003 for its E, nu" in md
+
+
 def test_short_run_writes_na(run_dir, tmp_path):
     short = tmp_path / "short"
     shutil.copytree(run_dir, short, ignore=shutil.ignore_patterns("figures"))

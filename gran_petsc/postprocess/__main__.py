@@ -14,7 +14,7 @@ Figures (PNG), tables (CSV) and summary.md for gran-petsc result directories: co
 (Eqs. 3-5), its sensitivity to eps_tol and Gap, pressures (Eqs. 6-7), contact-force (Eqs. 8-10)
 and contact-radius (Eq. 11) densities, fabric, rattlers, coordination near the die wall.
 Several directories are overlaid in the same figures (comparison mode); nonlocal runs use the
-Hertz run's K_H, beta_H in Eq. 6."""
+Hertz run's K_H, beta_H in Eq. 6 (one of another E, nu with K_H scaled by E/(1 - nu^2))."""
 
 
 def parse_fraction(text):

@@ -342,10 +342,19 @@ def hertz_reference(an: RunAnalysis, analyses):
     return (same or hz or [None])[0]
 
 
+def hertz_scale(an: RunAnalysis, ref: RunAnalysis):
+    """Factor from the Hertz reference's K_H to this run's: Hertz forces are E/(1 - nu^2)
+    times a function of the positions alone (walls rigid, one material), so the same bed
+    takes the same Hertz equilibria at any E, nu and every pressure scales by E* (Eq. 7's
+    K_H; tests/test_die.py checks it on the solver).  beta_H does not change."""
+    return F.eq7_k_h(an.run.E0, an.run.nu0) / F.eq7_k_h(ref.run.E0, ref.run.nu0)
+
+
 def fit_pressures(analyses):
     """Eq. 6 for every run: Hertz runs fit K_H, beta_H; nonlocal (and auto) runs fit K_NL,
-    beta_NL with K_H, beta_H of their Hertz reference (Eq. 7 values when no Hertz run was
-    given).  rho_c always comes from the run's own Eq. 3 fit."""
+    beta_NL with K_H, beta_H of their Hertz reference, K_H scaled by E/(1 - nu^2) when the
+    reference has another E or nu (Eq. 7 values when no Hertz run was given).  rho_c always
+    comes from the run's own Eq. 3 fit."""
     for an in analyses:
         if an.run.model == "hertz":
             rc = an.eq3.get("rho_c")
@@ -361,8 +370,13 @@ def fit_pressures(analyses):
         for col in PRESSURES:
             rho, p = _pressure_data(an.run, col)
             if ref is not None and ref.eq6.get(col) is not None and ref.eq6[col].ok:
-                kh, bh = ref.eq6[col]["K_H"], ref.eq6[col]["beta_H"]
+                scale = hertz_scale(an, ref)
+                kh, bh = scale * ref.eq6[col]["K_H"], ref.eq6[col]["beta_H"]
                 an.eq6_ref = f"K_H, beta_H from Hertz run {ref.label}"
+                if not math.isclose(scale, 1.0, rel_tol=1e-12):
+                    an.eq6_ref += (f", K_H x {scale:.4f} for its E, nu (E/(1 - nu^2) "
+                                   f"{an.run.E0:g}/(1 - {an.run.nu0:g}^2) against "
+                                   f"{ref.run.E0:g}/(1 - {ref.run.nu0:g}^2))")
             else:
                 kh, bh = F.eq7_k_h(an.run.E0, an.run.nu0), 1.5
                 an.eq6_ref = ("no usable Hertz run given: K_H, beta_H from Eq. 7 "
