@@ -20,7 +20,8 @@ FIGURES = ["fig3_coordination.png", "fig3_z_distribution.png", "fig3_neighbors.p
            "fig7_force_params.png", "fig9_radius_pdf.png", "fabric.png", "rattlers.png",
            "z_vs_wall_distance.png"]
 TABLES = ["per_step.csv", "fit_coordination.csv", "fit_pressure.csv", "fit_forces.csv",
-          "fit_radii.csv", "z_distribution.csv", "sensitivity.csv", "z_vs_wall_distance.csv"]
+          "fit_radii.csv", "z_distribution.csv", "sensitivity.csv", "z_vs_wall_distance.csv",
+          "paper_curves.csv"]
 
 
 def _rows(path):
@@ -111,6 +112,14 @@ def test_numbers_agree_with_the_solver(run_dir, processed):
     pres = [r for r in _rows(processed / "fit_pressure.csv") if r["law"] == "Eq. 6 (Hertz)"]
     kh = [r for r in pres if r["parameter"] == "K_H" and r["pressure"] == "p_top"][0]
     assert float(kh["eq7_K_H"]) == pytest.approx(7000 / (2 * math.pi * (1 - 0.35 ** 2)))
+    curves = _rows(processed / "paper_curves.csv")
+    assert len(curves) == len(summ)
+    for r in curves:                 # the solver's pressures next to the paper's Eq. 6 (Hertz)
+        k, rho = int(r["step"]), float(r["rho"])
+        assert float(r["p_top"]) == pytest.approx(float(summ[k]["p_top"]), rel=1e-9)
+        paper = 1301 * (rho - 0.5878) ** 1.491
+        assert float(r["p_top_paper"]) == pytest.approx(paper, rel=1e-9)
+        assert float(r["p_top_ratio"]) == pytest.approx(float(summ[k]["p_top"]) / paper)
     forces = _rows(processed / "fit_forces.csv")
     assert {r["contacts"] for r in forces} == {"PP", "PW"}
     alphas = [float(r["value"]) for r in forces if r["parameter"] == "alpha"

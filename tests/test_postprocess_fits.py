@@ -107,6 +107,22 @@ def test_eq7_values_match_the_paper_table():
     assert F.eq7_k_h(7000.0, 0.45) == pytest.approx(1397.0, abs=0.1)   # paper: 1397
 
 
+def test_paper_curves_are_the_physics_md_laws():
+    """The paper's Eq. 6 and Eq. 3 as postprocess draws and tabulates them (paper_curves.csv):
+    Hertz runs the Hertz term, nonlocal runs both, punch or wall constants, the paper's rho_c."""
+    from gran_petsc.postprocess import paper as P
+    d35, d45 = 1.0 - 0.5878, 0.9 - 0.5916
+    assert P.pressure_curve(0.35, "hertz", "p_top", 1.0) == pytest.approx(1301 * d35**1.491)
+    assert P.pressure_curve(0.35, "hertz", "p_bottom", 1.0) == pytest.approx(1301 * d35**1.491)
+    assert P.pressure_curve(0.35, "nonlocal", "p_wall", 1.0) == pytest.approx(
+        1237 * d35**1.565 + 1372 * d35**2.066)
+    assert P.pressure_curve(0.45, "auto", "p_top", 0.9) == pytest.approx(
+        1454 * d45**1.498 + 8640 * d45**2.453)
+    assert P.coordination_curve(0.35, 1.0) == pytest.approx(5.372 + 6.552 * d35**0.5009)
+    assert np.isnan(P.pressure_curve(0.35, "hertz", "p_top", 0.58))   # below rho_c
+    assert np.isnan(P.coordination_curve(0.2, 0.9))                    # a nu the paper lacks
+
+
 def test_reductions_eq9_eq10():
     f0, lam = F.pp_reduction(1.44)
     assert f0 == pytest.approx(math.sqrt(0.44)) and lam == pytest.approx(0.7)

@@ -15,7 +15,9 @@ Lower level: ``open_run(dir)`` -> :class:`Run` (``run.iter_steps()`` streams ste
 Eq. 3/5 fits), ``fit_pressures([analyses])`` (Eq. 6), and the fit functions of
 :mod:`gran_petsc.postprocess.fits` (``fit_eq3``, ``fit_eq5``, ``fit_eq6_hertz``,
 ``fit_eq6_nonlocal``, ``eq7_k_h``, ``fit_force_pp``, ``fit_force_pw``, ``fit_eq8``,
-``fit_radius``) and statistics of :mod:`gran_petsc.postprocess.statistics`.
+``fit_radius``), statistics of :mod:`gran_petsc.postprocess.statistics`, and the paper's
+fitted laws in :mod:`gran_petsc.postprocess.paper` (``pressure_curve``,
+``coordination_curve``).
 """
 
 from gran_petsc.postprocess.fits import (FitResult, eq3, eq5, eq6, eq7_k_h, eq8_pdf,  # noqa: F401

@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gran_petsc.postprocess import fits as F  # noqa: E402
+from gran_petsc.postprocess import paper as P  # noqa: E402
 from gran_petsc.postprocess import statistics as S  # noqa: E402
 
 COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -70,6 +71,17 @@ def fig_coordination(analyses, out, dpi, figures):
                               d.max() if len(d) else 1, 100)
             a2.loglog(dd, f["Z_0"] * dd ** f["theta"], "-", color=_c(k),
                       label=f"{an.label}: Z̄0={f['Z_0']:.3f}, θ={f['theta']:.3f}")
+    shown = set()
+    for k, an in enumerate(analyses):
+        pv = P.paper_values(an.run.nu0)
+        rho = an.per_step["rho"][np.isfinite(an.per_step["rho"])]
+        if pv is None or not len(rho) or an.run.nu0 in shown:
+            continue
+        shown.add(an.run.nu0)
+        rr = np.linspace(pv["Eq. 3"]["rho_c"] + 1e-6, max(rho.max(), 0.6), 200)
+        a1.plot(rr, P.coordination_curve(an.run.nu0, rr), "-", color=_c(k), alpha=0.3, lw=3,
+                zorder=0,
+                label=f"paper Eq. 3 (Hertz, ν={an.run.nu0:g})")
     a1.set_xlabel("relative density ρ")
     a1.set_ylabel("mean coordination Z̄ (bulk)")
     a1.legend(fontsize=7)
@@ -79,7 +91,8 @@ def fig_coordination(analyses, out, dpi, figures):
     a2.set_title("(b) log–log")
     if a2.has_data():
         a2.legend(fontsize=7)
-    _save(fig, out, "fig3_coordination.png", dpi, "Z̄(ρ) with the Eq. 3 fit (a), log–log (b)",
+    _save(fig, out, "fig3_coordination.png", dpi,
+          "Z̄(ρ) with the Eq. 3 fit and the paper's Eq. 3 (wide, faint) (a), log–log (b)",
           figures)
 
 
@@ -187,6 +200,15 @@ def fig_pressures(analyses, out, dpi, figures):
                 y2 = F.eq6(rc + rr_log, rc, vals["K_H"], vals["beta_H"], vals.get("K_NL", 0.0),
                            vals.get("beta_NL", 2.0))
                 a2.loglog(rr_log, y2, ls, color=_c(k), lw=1)
+        pv = P.paper_values(an.run.nu0)
+        rho_all = s["rho"][np.isfinite(s["rho"])]
+        if pv is not None and len(rho_all):
+            rr = np.linspace(pv["Eq. 3"]["rho_c"] + 1e-6, rho_all.max(), 200)
+            for col, name in (("p_top", "punch"), ("p_wall", "wall")):
+                a1.plot(rr, P.pressure_curve(an.run.nu0, an.run.model, col, rr),
+                        "--" if col == "p_wall" else "-", color=_c(k), alpha=0.3, lw=3,
+                        zorder=0,
+                        label=f"paper Eq. 6, ν={an.run.nu0:g}, {an.run.model} ({name})")
         if math.isfinite(rc) and math.isfinite(an.run.E0):
             rho = s["rho"][np.isfinite(s["rho"])]
             if len(rho):
@@ -204,7 +226,8 @@ def fig_pressures(analyses, out, dpi, figures):
     a2.set_ylabel("pressure (MPa)")
     a2.set_title("(b) log–log")
     _save(fig, out, "fig5_pressures.png", dpi,
-          "punch and die-wall pressures vs ρ with the Eq. 6 fits and the Eq. 7 prediction",
+          "punch and die-wall pressures vs ρ with the Eq. 6 fits, the Eq. 7 prediction and "
+          "the paper's Eq. 6 curves (wide, faint)",
           figures)
 
 

@@ -18,34 +18,13 @@ import numpy as np
 
 from gran_petsc.postprocess import fits as F
 from gran_petsc.postprocess import statistics as S
+from gran_petsc.postprocess.paper import (PAPER_FORCES, coordination_curve, paper_values,
+                                          pressure_curve)
 from gran_petsc.postprocess.reader import PostprocessError, Run, describe, open_run
 
 EPS_LIST = (1e-3, 5e-4, 1e-4, 5e-5)       # 0.1, 0.05, 0.01, 0.005 % (paper Fig. 4a)
 GAP_LIST = (1.0, 2.0, 3.0, 4.0)           # in mean radii (paper Fig. 4b)
 PRESSURES = ("p_top", "p_bottom", "p_wall")
-
-# physics.md "Paper results to reproduce" (Hertz unless said), keyed by Poisson ratio.
-PAPER = {
-    0.35: {"Eq. 3": {"rho_c": 0.5878, "Z_c": 5.372, "Z_0": 6.552, "theta": 0.5009},
-           "Eq. 5": {"N_c": 8.144, "N_0": 0.2547, "epsilon": 1.723},
-           "punch": {"K_H": 1301, "beta_H": 1.491, "K_NL": 3466, "beta_NL": 2.254},
-           "wall": {"K_H": 1237, "beta_H": 1.565, "K_NL": 1372, "beta_NL": 2.066}},
-    0.45: {"Eq. 3": {"rho_c": 0.5916, "Z_c": 5.452, "Z_0": 6.347, "theta": 0.4863},
-           "Eq. 5": {"N_c": 8.270, "N_0": 0.2334, "epsilon": 1.795},
-           "punch": {"K_H": 1454, "beta_H": 1.498, "K_NL": 8640, "beta_NL": 2.453},
-           "wall": {"K_H": 1306, "beta_H": 1.538, "K_NL": 5436, "beta_NL": 2.528}},
-}
-PAPER_FORCES = ("alpha from ~1 (exponential) at jamming toward 2 (Gaussian; nonlocal saturates "
-                "~1.8); gamma_PP > 0.6 saturating ~0.8; gamma_PW = 1")
-
-
-def paper_values(nu):
-    if nu is None or not math.isfinite(nu):
-        return None
-    for k, v in PAPER.items():
-        if abs(nu - k) < 0.025:
-            return v
-    return None
 
 
 @dataclass
@@ -385,6 +364,58 @@ def fit_pressures(analyses):
 
 
 # ---------------------------------------------------------------------------------------------
+# next to the paper's curves
+
+
+def paper_curve_rows(analyses):
+    """Per summary row of each run whose nu the paper has: the measured pressures next to
+    the paper's Eq. 6 at the same rho (and their ratio), and the bulk Z at stored steps next
+    to the paper's Eq. 3 (Hertz runs; the paper fits Eq. 3 to Hertz only)."""
+    rows = []
+    for an in analyses:
+        if paper_values(an.run.nu0) is None:
+            continue
+        s = an.run.summary
+        rho = np.asarray(s["rho"], float)
+        ps = an.per_step
+        z_at = dict(zip(np.asarray(ps.get("step", []), int).tolist(),
+                        np.asarray(ps.get("z_mean", []), float).tolist()))
+        curves = {c: pressure_curve(an.run.nu0, an.run.model, c, rho) for c in PRESSURES}
+        zc = coordination_curve(an.run.nu0, rho) if an.run.model == "hertz" else \
+            np.full(rho.shape, np.nan)
+        for k in range(len(rho)):
+            step = int(s["step"][k])
+            r = {"run": an.label, "model": an.run.model, "nu": an.run.nu0, "step": step,
+                 "rho": rho[k]}
+            for c in PRESSURES:
+                meas, pap = float(s[c][k]), float(curves[c][k])
+                r[c], r[f"{c}_paper"] = meas, pap
+                r[f"{c}_ratio"] = meas / pap if pap > 0 else float("nan")
+            r["z_bulk"] = z_at.get(step, float("nan"))
+            r["z_paper"] = zc[k]
+            rows.append(r)
+    return rows
+
+
+def _paper_curve_table(an, rows):
+    """A few rows of paper_curves.csv for summary.md: near rho 0.70, 0.80, 0.90 and the last."""
+    mine = [r for r in rows if r["run"] == an.label and math.isfinite(r["p_top_paper"])]
+    if not mine:
+        return None
+    rho = np.array([r["rho"] for r in mine])
+    pick = sorted({int(np.argmin(np.abs(rho - t))) for t in (0.70, 0.80, 0.90)
+                   if rho.min() - 0.02 <= t <= rho.max()} | {len(mine) - 1})
+    out = []
+    for i in pick:
+        r = mine[i]
+        out.append([f"{r['rho']:.4f}", _p(r["p_top"]), _p(r["p_top_paper"]),
+                    f"{r['p_top_ratio']:.3f}", _p(r["p_wall"]), _p(r["p_wall_paper"]),
+                    f"{r['p_wall_ratio']:.3f}"])
+    return _md_table(["ρ", "p_top (MPa)", "paper", "ratio", "p_wall (MPa)", "paper", "ratio"],
+                     out)
+
+
+# ---------------------------------------------------------------------------------------------
 # tables
 
 
@@ -453,6 +484,11 @@ def write_tables(analyses, out: Path):
     cols = ["run", "model", "nu", "pressure", "law", "parameter", "value", "stderr",
             "ci95_low", "ci95_high", "n", "dof", "status", "eq7_K_H", "paper"]
     files["fit_pressure"] = _write_csv(out / "fit_pressure.csv", rows, cols)
+    cols = ["run", "model", "nu", "step", "rho"] + [f"{c}{x}" for c in PRESSURES
+                                                    for x in ("", "_paper", "_ratio")] \
+        + ["z_bulk", "z_paper"]
+    files["paper_curves"] = _write_csv(out / "paper_curves.csv", paper_curve_rows(analyses),
+                                       cols)
     # force and radius fits at chosen rho
     rows, rrows = [], []
     for an in analyses:
@@ -628,6 +664,7 @@ def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds):
         L.append(_md_table(hdr, rows) + "\n")
 
     # 3. pressures
+    curve_rows = paper_curve_rows(analyses)
     L.append("## 3. Punch and die-wall pressures (paper Fig. 5)\n")
     L.append("Eq. 6, σ = K_H(ρ − ρc)^β_H + K_NL(ρ − ρc)^β_NL, least squares on σ (MPa) over "
              "the summary.csv rows with ρ > ρc; ρc of the run's Eq. 3 (fitted, or fixed by "
@@ -654,6 +691,13 @@ def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds):
                  f"{warn}){note}\n")
         L.append(_md_table(["pressure", "parameter", "fitted [95 % CI]", "Eq. 7", "paper"],
                            rows) + "\n")
+        tab = _paper_curve_table(an, curve_rows)
+        if tab:
+            terms = "its Hertz term" if an.run.model == "hertz" else "both terms"
+            L.append(f"Next to the paper's Eq. 6 curve at the same ρ ({terms}, the paper's "
+                     f"ρc {paper_values(an.run.nu0)['Eq. 3']['rho_c']}; every row in "
+                     "paper_curves.csv):\n")
+            L.append(tab + "\n")
         if an.eq6_free:
             L.append("Diagnostic (not the paper's procedure): the Hertz term with ρc free, "
                      "i.e. the jamming density seen by the pressure itself:\n")
