@@ -114,8 +114,8 @@ def windows(args):
             w.append(("n%d_high" % args.size, bed, common.die_radius_for(args.size), h, rho,
                       rho + 0.01, 3))
         return w
-    w = [("low", common.BED500, 1.0, common.BED500_HEIGHT, 0.62, 0.63 if args.quick else 0.64,
-          3 if args.quick else 6)]
+    w = [("low", common.BED500, common.BED500_RADIUS, common.BED500_HEIGHT, 0.62,
+          0.63 if args.quick else 0.64, 3 if args.quick else 6)]
     if not args.quick and "high" in args.windows:
         bed, h, rho = common.state500(0.84)
         w.append(("high", bed, 1.0, h, rho, rho + 0.01, 3))

@@ -67,8 +67,9 @@ def _interp(rho, d, k, thr):
 
 def run_model(model, nu, final, steps, args):
     wd = WD / f"{model}_nu{nu}_to{final}_s{steps}"
-    sc = common.write_scene(wd / "scene.toml", bed_file=common.BED500, die_radius=1.0,
-                            height=common.BED500_HEIGHT, final_density=final, steps=steps,
+    sc = common.write_scene(wd / "scene.toml", bed_file=common.BED500,
+                            die_radius=common.BED500_RADIUS, height=common.BED500_HEIGHT,
+                            final_density=final, steps=steps,
                             nu=nu, contact=model, contacts=False,
                             auto_threshold=args.auto_threshold if model == "auto" else None)
     res = common.run_cli(sc, wd / "run", np_=1, timeout=args.timeout, log=wd / "run.log")

@@ -35,6 +35,7 @@ DATA = ROOT / "tests" / "data"
 BEDS = tomllib.loads((DATA / "beds.toml").read_text())
 BED500 = DATA / "bed_jammed_500.csv"
 BED500_HEIGHT = BEDS["bed_jammed_500"]["height"]
+BED500_RADIUS = BEDS["bed_jammed_500"]["radius"]
 R_PAPER = 0.125          # mm
 DIE_RADIUS_40K = 5.0     # mm: the paper's 40,000 spheres in a 10 mm die
 
@@ -344,8 +345,9 @@ def path500(final=0.90, steps=28, nu=0.35, contact="hertz", np_=1, timeout=900, 
     out = wd / "run"
     if (wd / "done").exists():
         return out, read_summary(out)
-    sc = write_scene(wd / "scene.toml", bed_file=BED500, die_radius=1.0, height=BED500_HEIGHT,
-                     final_density=final, steps=steps, nu=nu, contact=contact, contacts=True)
+    sc = write_scene(wd / "scene.toml", bed_file=BED500, die_radius=BED500_RADIUS,
+                     height=BED500_HEIGHT, final_density=final, steps=steps, nu=nu,
+                     contact=contact, contacts=True)
     res = run_cli(sc, out, petsc=petsc, np_=np_, timeout=timeout, log=wd / "run.log")
     (wd / "done").write_text(json.dumps({"rc": res["rc"], "wall": res["wall"],
                                          "load1": res["load1_after"], "cmd": res["cmd"]}))
@@ -357,7 +359,7 @@ def state500(rho, **kw):
     out, rows = path500(**kw)
     if not rows:
         raise RuntimeError(f"path500 {kw} produced no steps")
-    return written_state(out, rho, 1.0)
+    return written_state(out, rho, BED500_RADIUS)
 
 
 def written_state(out, rho, die_radius):

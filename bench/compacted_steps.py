@@ -31,9 +31,8 @@ def write_scene(path: Path, bed: str, steps: int) -> Path:
         kw = dict(bed_file=common.DATA / "bed_compacted_5000.csv", die_radius=BED["radius"],
                   height=BED["height"], bottom=BED["bottom"], final_density=final)
     else:
-        b5 = common.BEDS["bed_jammed_500"]
-        kw = dict(bed_file=common.BED500, die_radius=b5["radius"], height=b5["height"],
-                  final_density=0.74)
+        kw = dict(bed_file=common.BED500, die_radius=common.BED500_RADIUS,
+                  height=common.BED500_HEIGHT, final_density=0.74)
     return common.write_scene(path, steps=steps, contact="nonlocal", **kw)
 
 

@@ -232,10 +232,11 @@ def loadstep_part(args, cmd):
         starts.append((f"hertz eq {rho:.3f}", bed, h, rho))
     k = args.load_steps
     for label, bed, h, rho0 in starts:
-        rho0 = common.rho_of(common.read_bed_csv(bed)[1], 1.0, h)
+        rho0 = common.rho_of(common.read_bed_csv(bed)[1], common.BED500_RADIUS, h)
         for model, method in (("hertz", None), ("nonlocal", "anderson"), ("nonlocal", "picard")):
             wd = common.WORK / "nonlocal" / f"step_{label.split()[-1]}_{model}_{method}"
-            sc = common.write_scene(wd / "scene.toml", bed_file=bed, die_radius=1.0, height=h,
+            sc = common.write_scene(wd / "scene.toml", bed_file=bed,
+                                    die_radius=common.BED500_RADIUS, height=h,
                                     final_density=rho0 + k * D_RHO, steps=k, contact=model,
                                     nu=NU, contacts=False)
             pet = [] if method is None else ["-gran_nl_method", method]

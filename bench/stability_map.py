@@ -74,7 +74,7 @@ def states(contact, nu, rhos, args):
         bed = out.parent / f"state_step{k}.csv"
         if not bed.exists():
             common.write_bed_csv(bed, x, rad)
-        st[r] = (bed, common.height_for(rad, 1.0, rho_k), rho_k)
+        st[r] = (bed, common.height_for(rad, common.BED500_RADIUS, rho_k), rho_k)
     return st
 
 
@@ -87,8 +87,9 @@ def cell(method, model, nu, rho, state, nsteps, args):
     tag = f"{model}_{method}_nu{nu}_rho{rho}_s{nsteps}"
     wd = WD / tag
     # the states are solver output, not user beds: nonlocal ones overlap past R/2 at rho 0.95
-    sc = common.write_scene(wd / "scene.toml", bed_file=bed, die_radius=1.0, height=h,
-                            final_density=rho_k + STEPS[nsteps], steps=1, nu=nu, contact=model,
+    sc = common.write_scene(wd / "scene.toml", bed_file=bed, die_radius=common.BED500_RADIUS,
+                            height=h, final_density=rho_k + STEPS[nsteps], steps=1, nu=nu,
+                            contact=model,
                             contacts=False, max_overlap=1.0)
     if method == "default":
         petsc = []
