@@ -279,7 +279,8 @@ def test_short_run_writes_na(run_dir, tmp_path):
             if int(k) > 1:
                 del h["steps"][k]
     lines = (short / "summary.csv").read_text().splitlines()
-    (short / "summary.csv").write_text("\n".join(lines[:3]) + "\n")
+    damaged = "," + ",".join(lines[2].split(",")[1:])     # a row without its step number
+    (short / "summary.csv").write_text("\n".join(lines[:3] + [damaged]) + "\n")
     p = _pp(short, "--out", tmp_path / "short_out")
     assert p.returncode == 0, p.stderr
     md = (tmp_path / "short_out" / "summary.md").read_text()

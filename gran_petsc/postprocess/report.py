@@ -384,6 +384,8 @@ def paper_curve_rows(analyses):
         zc = coordination_curve(an.run.nu0, rho) if an.run.model == "hertz" else \
             np.full(rho.shape, np.nan)
         for k in range(len(rho)):
+            if not (math.isfinite(s["step"][k]) and math.isfinite(rho[k])):
+                continue           # a damaged summary row: nothing to set beside the paper
             step = int(s["step"][k])
             r = {"run": an.label, "model": an.run.model, "nu": an.run.nu0, "step": step,
                  "rho": rho[k]}
