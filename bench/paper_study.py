@@ -8,6 +8,9 @@
                                                    # from that run's jammed state (step 0)
     .venv/bin/python bench/paper_study.py --model nonlocal \
         --start-from bench/results/paper_study/jammed/jammed_40000_nu0.35.h5   # a kept one
+    .venv/bin/python bench/paper_study.py --model nonlocal --nu 0.45 --start-from ... \
+        --report-only --hertz n40000_hertz_nu0.35_from_jammed_40000_nu0.35   # Eq. 6 the
+                                                   # paper's way, K_H from that Hertz run
 
 The paper's scene: N = 40,000 spheres of R = 0.125 mm, E = 7000 MPa, nu 0.35 or 0.45, a 10 mm
 die (radius 5 mm), ballistic deposition with restructuring, jamming by the punch, then 125
@@ -45,6 +48,7 @@ import shutil
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -210,6 +214,11 @@ def main(argv=None):
     ap.add_argument("--write-jammed", nargs=2, metavar=("RUN_DIR", "BED_H5"),
                     help="do not run: write step 0 of the run in RUN_DIR (e.g. a "
                          "bench/jam_only.sh output) as a jammed bed file for --start-from")
+    ap.add_argument("--hertz", metavar="TAG",
+                    help="with --model nonlocal or auto: postprocess next to the Hertz run TAG "
+                         "(e.g. n40000_hertz_nu0.35_from_jammed_40000_nu0.35), whose K_H, beta_H "
+                         "Eq. 6 then takes, scaled by E/(1 - nu^2) for another nu (the paper's "
+                         "way; without it, Eq. 7's)")
     ap.add_argument("--fresh", action="store_true", help="discard an earlier run of this tag")
     ap.add_argument("--report-only", action="store_true",
                     help="do not run: only postprocess the run as it stands")
@@ -226,10 +235,22 @@ def main(argv=None):
         tag += f"_from_{Path(src).stem if src.endswith('.h5') else src}"
     wd, out = WD / tag, OUT / tag
     run_dir = wd / "run"
+    hertz = None
+    if args.hertz:   # checked before any work
+        hertz = WD / args.hertz / "run"
+        if args.model == "hertz":
+            ap.error("--hertz: only with --model nonlocal or auto")
+        if not common.read_summary(hertz):
+            ap.error(f"--hertz {args.hertz}: no Hertz run in {hertz}")
+        hs = hertz.parent / "scene.toml"
+        model = tomllib.loads(hs.read_text()).get("model", {}).get("contact", "hertz") \
+            if hs.exists() else "hertz"
+        if model != "hertz":
+            ap.error(f"--hertz {args.hertz}: that run's model is {model}, not hertz")
     if args.report_only:
         if not common.read_summary(run_dir):
             ap.error(f"--report-only: no run of {tag} in {run_dir}")
-        report(run_dir, wd, out, dict(os.environ, **common.MPI_ENV))
+        report(run_dir, wd, out, dict(os.environ, **common.MPI_ENV), hertz)
         return 0
     if args.fresh and wd.exists():
         shutil.rmtree(wd)
@@ -295,7 +316,7 @@ def main(argv=None):
     print(f"{tag}: {status}; {row['steps_done']} of {args.steps} steps, rho "
           f"{row['rho_last']}, {wall:.0f} s")
     if rows:
-        report(run_dir, wd, out, env)
+        report(run_dir, wd, out, env, hertz)
     return 0
 
 
@@ -305,18 +326,22 @@ def _tail(path, nbytes=4096):
         return fh.read().decode(errors="replace")
 
 
-def report(run_dir, wd, out, env):
+def report(run_dir, wd, out, env, hertz=None):
     """postprocess twice: rho_c fitted (the paper's way) -> summary.md, fit_*.csv; and
-    rho_c fixed at the measured jamming point (step 0) -> *_rhoc_start.*"""
+    rho_c fixed at the measured jamming point (step 0) -> *_rhoc_start.*.  With the run
+    folder of a Hertz run (--hertz), a nonlocal run is postprocessed next to it: its Eq. 6
+    takes that run's K_H, beta_H (the paper's way; scaled by E/(1 - nu^2) for another nu)."""
     logs = []
+    dirs = [str(hertz), str(run_dir)] if hertz else [str(run_dir)]
     for variant, extra, suffix in (("report", [], ""),
                                    ("report_rhoc_start", ["--rho-c", "start"], "_rhoc_start")):
-        cmd = [common.PY, "-m", "gran_petsc.postprocess", str(run_dir), "--out",
+        cmd = [common.PY, "-m", "gran_petsc.postprocess", *dirs, "--out",
                str(wd / variant), *extra]
         pp = subprocess.run(cmd, capture_output=True, text=True,
                             env=dict(env, MPLBACKEND="Agg"), cwd=str(common.ROOT))
         logs.append(f"$ {shlex.join(cmd)}\n{pp.stdout}{pp.stderr}")
-        for f in ("summary.md", "fit_coordination.csv", "fit_pressure.csv", "fit_forces.csv"):
+        for f in ("summary.md", "fit_coordination.csv", "fit_pressure.csv", "fit_forces.csv",
+                  "paper_curves.csv"):
             if (wd / variant / f).exists():
                 stem, ext = f.rsplit(".", 1)
                 shutil.copy(wd / variant / f, out / f"{stem}{suffix}.{ext}")
