@@ -14,7 +14,9 @@ the punch and the die wall: the measured ratio nonlocal/Hertz, and the ratio of 
 Eq. 6 fits (nonlocal over its Hertz term, physics.md) (a) at the same rho and (b) at the
 same Hertz pressure, i.e. at the rho where the paper's Hertz curve has this bed's Hertz
 pressure.  Our bed jams at a higher rho than the paper's, so (b) compares the nonlocal
-effect at equal loading.  Writes paper_excess.csv and paper_excess.png into --out.
+effect at equal loading.  Writes paper_excess.csv and paper_excess.png into --out and prints
+the ranges of measured / paper from 0.03 above the first step (right above jamming the two
+runs' paths part).
 """
 
 from __future__ import annotations
@@ -93,13 +95,14 @@ def plot(rows, nu, path):
     rho = np.array([r["rho"] for r in rows])
     for ax, (side, _) in zip(axes, SIDES):
         ax.plot(rho, [r[f"{side}_ratio"] for r in rows], "o", ms=3, mfc="none",
-                label="gran-petsc, 40,000: nonlocal / Hertz")
+                label="gran-petsc: nonlocal / Hertz")
         ax.plot(rho, [r[f"{side}_paper_ratio_same_rho"] for r in rows], "-", color="0.5",
                 label="paper's Eq. 6 fits, same ρ")
         ax.plot(rho, [r[f"{side}_paper_ratio_same_hertz"] for r in rows], "--", color="k",
                 label="paper's Eq. 6 fits, same Hertz pressure")
         ax.set_xlabel("ρ")
-        ax.set_title(f"{'punch' if side == 'punch' else 'die wall'}, ν = {nu:g}")
+        ax.set_title(f"{'punch' if side == 'punch' else 'die wall'}, ν = {nu:g}, "
+                     f"{len(rows)} steps from ρ {rho[0]:.4f}")
         ax.legend(fontsize=7)
     axes[0].set_ylabel("nonlocal pressure / Hertz pressure")
     fig.tight_layout()
@@ -120,13 +123,18 @@ def main(argv=None):
                      command=shlex.join(["bench/paper_excess.py", *sys.argv[1:]]),
                      extra={"hertz_scale": f"{scale:.6f}"})
     plot(rows, nu, args.out / "paper_excess.png")
+    # right above jamming the two runs' paths part (equilibria are not unique there): the
+    # summary starts 0.03 above the first step's rho
+    far = [r for r in rows if r["rho"] >= rows[0]["rho"] + 0.03]
     for side, _ in SIDES:
-        q = np.array([r[f"{side}_ratio"] / r[f"{side}_paper_ratio_same_hertz"] for r in rows
-                      if r["step"] > 0])
-        s = np.array([r[f"{side}_ratio"] / r[f"{side}_paper_ratio_same_rho"] for r in rows
-                      if r["step"] > 0])
-        print(f"{side}: measured / paper ratio at the same Hertz pressure {q.min():.3f}-"
-              f"{q.max():.3f} (last {q[-1]:.3f}); at the same rho {s.min():.3f}-{s.max():.3f}")
+        q = np.array([r[f"{side}_ratio"] / r[f"{side}_paper_ratio_same_hertz"] for r in far])
+        s = np.array([r[f"{side}_ratio"] / r[f"{side}_paper_ratio_same_rho"] for r in far])
+        mid = np.array([r[f"{side}_ratio"] / r[f"{side}_paper_ratio_same_hertz"] for r in far
+                        if r["rho"] <= 0.90])
+        print(f"{side}, rho {far[0]['rho']:.3f}-{far[-1]['rho']:.3f}: measured / paper ratio at "
+              f"the same Hertz pressure {q.min():.3f}-{q.max():.3f} (to rho 0.90 "
+              f"{mid.min():.3f}-{mid.max():.3f}, last {q[-1]:.3f}); at the same rho "
+              f"{s.min():.3f}-{s.max():.3f}")
     print(f"paper_excess: wrote {args.out / 'paper_excess.csv'} and paper_excess.png "
           f"({len(rows)} steps, Hertz x {scale:.4f})")
     return 0
