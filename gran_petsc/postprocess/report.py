@@ -448,7 +448,7 @@ def _pct(e):
     return f"{100 * e:g} %"
 
 
-def write_tables(analyses, out: Path):
+def write_tables(analyses, out: Path, curve_rows):
     files = {}
     rows = []
     for an in analyses:
@@ -489,8 +489,7 @@ def write_tables(analyses, out: Path):
     cols = ["run", "model", "nu", "step", "rho"] + [f"{c}{x}" for c in PRESSURES
                                                     for x in ("", "_paper", "_ratio")] \
         + ["z_bulk", "z_paper"]
-    files["paper_curves"] = _write_csv(out / "paper_curves.csv", paper_curve_rows(analyses),
-                                       cols)
+    files["paper_curves"] = _write_csv(out / "paper_curves.csv", curve_rows, cols)
     # force and radius fits at chosen rho
     rows, rrows = [], []
     for an in analyses:
@@ -572,7 +571,7 @@ def _p(v, digits=4):
     return f"{v:.{digits}g}" if isinstance(v, (int, float, np.floating)) else str(v)
 
 
-def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds):
+def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds, curve_rows):
     L = []
     L.append("# gran-petsc postprocess\n")
     L.append(f"Analysis of {len(analyses)} run(s); eps_tol = {_pct(opt.eps_tol)}, "
@@ -666,7 +665,6 @@ def write_markdown(analyses, out: Path, figures, tables, opt: Options, seconds):
         L.append(_md_table(hdr, rows) + "\n")
 
     # 3. pressures
-    curve_rows = paper_curve_rows(analyses)
     L.append("## 3. Punch and die-wall pressures (paper Fig. 5)\n")
     L.append("Eq. 6, σ = K_H(ρ − ρc)^β_H + K_NL(ρ − ρc)^β_NL, least squares on σ (MPa) over "
              "the summary.csv rows with ρ > ρc; ρc of the run's Eq. 3 (fitted, or fixed by "
@@ -839,14 +837,15 @@ def postprocess(dirs, out=None, options: Options | None = None, **kw) -> Report:
         if not opt.quiet:
             print(f"postprocess: {an.label}: {len(r.step_keys)} steps in {an.seconds:.1f} s")
     fit_pressures(analyses)
-    tables = write_tables(analyses, out)
+    curve_rows = paper_curve_rows(analyses)
+    tables = write_tables(analyses, out, curve_rows)
     figures = []
     if opt.figures:
         from gran_petsc.postprocess import figures as FG
 
         figures = FG.make_figures(analyses, out, dpi=opt.dpi)
     seconds = time.perf_counter() - t0
-    summary = write_markdown(analyses, out, figures, tables, opt, seconds)
+    summary = write_markdown(analyses, out, figures, tables, opt, seconds, curve_rows)
     return Report(out=out, analyses=analyses, tables=tables, figures=figures, summary=summary,
                   seconds=seconds)
 
