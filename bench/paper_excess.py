@@ -35,7 +35,7 @@ sys.path.insert(0, str(HERE.parent))
 
 import common  # noqa: E402
 
-from gran_petsc.postprocess.paper import paper_values  # noqa: E402
+from gran_petsc.postprocess.paper import paper_values, pressure_curve  # noqa: E402
 
 SIDES = (("punch", "p_top"), ("wall", "p_wall"))
 
@@ -65,22 +65,25 @@ def excess_rows(hertz: Path, nonlocal_: Path):
     h, n = summary(hertz), summary(nonlocal_)
     rc = pv["Eq. 3"]["rho_c"]
     rows = []
+    def paper_ratio(col, rho):
+        """The paper's nonlocal Eq. 6 over its Hertz term at rho."""
+        return float(pressure_curve(nun, "nonlocal", col, rho)
+                     / pressure_curve(nun, "hertz", col, rho))
+
     for step in sorted(set(h) & set(n)):
         rho = n[step]["rho"]
         r = {"step": step, "rho": rho}
         for side, col in SIDES:
             c = pv[side]
             p_h, p_n = scale * h[step][col], n[step][col]
-            d_rho = max(rho - rc, 0.0)
-            d_eq = (p_h / c["K_H"]) ** (1 / c["beta_H"]) if p_h > 0 else 0.0
+            # the rho at which the paper's Hertz curve carries this Hertz pressure
+            rho_eq = rc + (p_h / c["K_H"]) ** (1 / c["beta_H"]) if p_h > 0 else float("nan")
             r.update({
                 f"{side}_hertz": p_h, f"{side}_nonlocal": p_n,
                 f"{side}_ratio": p_n / p_h if p_h > 0 else float("nan"),
-                f"{side}_paper_ratio_same_rho":
-                    1 + c["K_NL"] / c["K_H"] * d_rho ** (c["beta_NL"] - c["beta_H"]),
-                f"{side}_paper_rho_same_hertz": rc + d_eq,
-                f"{side}_paper_ratio_same_hertz":
-                    1 + c["K_NL"] / c["K_H"] * d_eq ** (c["beta_NL"] - c["beta_H"]),
+                f"{side}_paper_ratio_same_rho": paper_ratio(col, rho),
+                f"{side}_paper_rho_same_hertz": rho_eq,
+                f"{side}_paper_ratio_same_hertz": paper_ratio(col, rho_eq),
             })
         rows.append(r)
     return rows, scale, nun
