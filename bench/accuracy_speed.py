@@ -118,7 +118,7 @@ def windows(args):
           0.63 if args.quick else 0.64, 3 if args.quick else 6)]
     if not args.quick and "high" in args.windows:
         bed, h, rho = common.state500(0.84)
-        w.append(("high", bed, 1.0, h, rho, rho + 0.01, 3))
+        w.append(("high", bed, common.BED500_RADIUS, h, rho, rho + 0.01, 3))
     return [x for x in w if x[0] in args.windows]
 
 
