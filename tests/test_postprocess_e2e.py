@@ -183,19 +183,26 @@ def test_geometric_coordination_leaves_gamma_nl_out(run_dir, tmp_path):
         np.all(b.per_step["z_mean_geometric"] == 0)
 
 
-def test_comparison_mode_uses_hertz_constants(run_dir, tmp_path):
-    nl = tmp_path / "nonlocal"
-    shutil.copytree(run_dir, nl, ignore=shutil.ignore_patterns("figures"))
-    with h5py.File(nl / "results.h5", "r+") as h:
+def _as_nonlocal(run_dir, dst, factor, nu=None):
+    """A copy of the Hertz run marked nonlocal, pressures times factor(rho); nu rewritten."""
+    shutil.copytree(run_dir, dst, ignore=shutil.ignore_patterns("figures"))
+    with h5py.File(dst / "results.h5", "r+") as h:
         h.attrs["scene"] = str(h.attrs["scene"]) + '[model]\ncontact = "nonlocal"\n'
-    rows = _rows(nl / "summary.csv")
+        if nu is not None:
+            h["materials/nu"][...] = nu
+    rows = _rows(dst / "summary.csv")
     for r in rows:
         for c in ("p_top", "p_bottom", "p_wall"):
-            r[c] = str(float(r[c]) * (1.0 + 2.0 * (float(r["rho"]) - 0.6)))
-    with open(nl / "summary.csv", "w", newline="") as fh:
+            r[c] = str(float(r[c]) * factor(float(r["rho"])))
+    with open(dst / "summary.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+    return dst
+
+
+def test_comparison_mode_uses_hertz_constants(run_dir, tmp_path):
+    nl = _as_nonlocal(run_dir, tmp_path / "nonlocal", lambda r: 1.0 + 2.0 * (r - 0.6))
     out = tmp_path / "cmp"
     p = _pp(run_dir, nl, "--out", out, "--rho", "0.62,0.66")
     assert p.returncode == 0, p.stderr
@@ -215,24 +222,6 @@ def test_comparison_mode_uses_hertz_constants(run_dir, tmp_path):
     assert steps == {("hertz", "0"), ("hertz", last), ("nonlocal", "0"), ("nonlocal", last)}
     for name in FIGURES:
         assert (out / name).stat().st_size > 5000
-
-
-def _as_nonlocal(run_dir, dst, factor, nu=None):
-    """A copy of the Hertz run marked nonlocal, pressures times factor(rho); nu rewritten."""
-    shutil.copytree(run_dir, dst, ignore=shutil.ignore_patterns("figures"))
-    with h5py.File(dst / "results.h5", "r+") as h:
-        h.attrs["scene"] = str(h.attrs["scene"]) + '[model]\ncontact = "nonlocal"\n'
-        if nu is not None:
-            h["materials/nu"][...] = nu
-    rows = _rows(dst / "summary.csv")
-    for r in rows:
-        for c in ("p_top", "p_bottom", "p_wall"):
-            r[c] = str(float(r[c]) * factor(float(r["rho"])))
-    with open(dst / "summary.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    return dst
 
 
 def test_hertz_constants_scale_with_the_plane_strain_modulus(run_dir, tmp_path):
