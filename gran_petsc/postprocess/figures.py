@@ -201,16 +201,15 @@ def fig_pressures(analyses, out, dpi, figures):
                            vals.get("beta_NL", 2.0))
                 a2.loglog(rr_log, y2, ls, color=_c(k), lw=1)
         pv = P.paper_values(an.run.nu0)
-        rho_all = s["rho"][np.isfinite(s["rho"])]
-        if pv is not None and len(rho_all):
-            rr = np.linspace(pv["Eq. 3"]["rho_c"] + 1e-6, rho_all.max(), 200)
+        rho = s["rho"][np.isfinite(s["rho"])]
+        if pv is not None and len(rho):
+            rr = np.linspace(pv["Eq. 3"]["rho_c"] + 1e-6, rho.max(), 200)
             for col, name in (("p_top", "punch"), ("p_wall", "wall")):
                 a1.plot(rr, P.pressure_curve(an.run.nu0, an.run.model, col, rr),
                         "--" if col == "p_wall" else "-", color=_c(k), alpha=0.3, lw=3,
                         zorder=0,
                         label=f"paper Eq. 6, ν={an.run.nu0:g}, {an.run.model} ({name})")
         if math.isfinite(rc) and math.isfinite(an.run.E0):
-            rho = s["rho"][np.isfinite(s["rho"])]
             if len(rho):
                 rr = np.linspace(rc + 1e-6, rho.max(), 200)
                 k7 = F.eq7_k_h(an.run.E0, an.run.nu0)
