@@ -48,7 +48,6 @@ import shutil
 import subprocess
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -218,7 +217,8 @@ def main(argv=None):
                     help="with --model nonlocal or auto: postprocess next to the Hertz run TAG "
                          "(e.g. n40000_hertz_nu0.35_from_jammed_40000_nu0.35), whose K_H, beta_H "
                          "Eq. 6 then takes, scaled by E/(1 - nu^2) for another nu (the paper's "
-                         "way; without it, Eq. 7's)")
+                         "way; without it, Eq. 7's); its run folder, or else its committed "
+                         "bench/results/paper_study/TAG (summary and scene)")
     ap.add_argument("--fresh", action="store_true", help="discard an earlier run of this tag")
     ap.add_argument("--report-only", action="store_true",
                     help="do not run: only postprocess the run as it stands")
@@ -237,16 +237,11 @@ def main(argv=None):
     run_dir = wd / "run"
     hertz = None
     if args.hertz:   # checked before any work
-        hertz = WD / args.hertz / "run"
         if args.model == "hertz":
             ap.error("--hertz: only with --model nonlocal or auto")
-        if not common.read_summary(hertz):
-            ap.error(f"--hertz {args.hertz}: no Hertz run in {hertz}")
-        hs = hertz.parent / "scene.toml"
-        model = tomllib.loads(hs.read_text()).get("model", {}).get("contact", "hertz") \
-            if hs.exists() else "hertz"
-        if model != "hertz":
-            ap.error(f"--hertz {args.hertz}: that run's model is {model}, not hertz")
+        hertz, why = hertz_reference(args.hertz)
+        if why:
+            ap.error(f"--hertz {args.hertz}: {why}")
     if args.report_only:
         if not common.read_summary(run_dir):
             ap.error(f"--report-only: no run of {tag} in {run_dir}")
@@ -324,6 +319,23 @@ def _tail(path, nbytes=4096):
     with open(path, "rb") as fh:
         fh.seek(max(0, fh.seek(0, 2) - nbytes))
         return fh.read().decode(errors="replace")
+
+
+def hertz_reference(tag):
+    """The folder --hertz TAG postprocesses next to, and why it cannot (None if it can): the
+    run folder under bench/work, or else the committed bench/results/paper_study/TAG
+    (summary.csv and scene.toml, so a fresh checkout has it; Eq. 6 takes only the pressures,
+    so its K_H, beta_H are the same, while Z's fits then come from the summary's rows)."""
+    from gran_petsc.postprocess.reader import PostprocessError, open_run
+    for folder in (WD / tag / "run", OUT / tag):
+        if (folder / "summary.csv").exists():
+            try:
+                model = open_run(folder).model
+            except PostprocessError as e:
+                return folder, str(e)
+            return folder, None if model == "hertz" else \
+                f"that run's model is {model}, not hertz"
+    return None, f"no Hertz run in {WD / tag / 'run'} or {OUT / tag}"
 
 
 def report(run_dir, wd, out, env, hertz=None):
