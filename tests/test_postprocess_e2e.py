@@ -224,6 +224,32 @@ def test_comparison_mode_uses_hertz_constants(run_dir, tmp_path):
         assert (out / name).stat().st_size > 5000
 
 
+def test_a_summary_only_hertz_reference_gives_the_same_eq6_constants(run_dir, tmp_path):
+    """Eq. 6 takes only the Hertz run's pressures: its summary.csv and scene.toml alone (what
+    bench/paper_study.py commits of a run, and --hertz falls back to) give the nonlocal fit
+    the same K_H, beta_H and so the same K_NL, beta_NL as the whole run folder."""
+    nl = _as_nonlocal(run_dir, tmp_path / "nonlocal", lambda r: 1.0 + 2.0 * (r - 0.6))
+    kept = tmp_path / "hertz"
+    kept.mkdir()
+    for f in ("summary.csv", "scene.toml"):
+        shutil.copy(run_dir / f, kept / f)
+    fits = {}
+    for rho_c in ("start", "fit"):
+        for ref in (run_dir, kept):
+            out = tmp_path / f"{ref.name}_{rho_c}"
+            p = _pp(ref, nl, "--out", out, "--rho", "0.62,0.66", "--rho-c", rho_c)
+            assert p.returncode == 0, p.stderr
+            fits[ref, rho_c] = {(r["pressure"], r["parameter"]): float(r["value"])
+                                for r in _rows(out / "fit_pressure.csv")
+                                if r["run"] == "nonlocal" and r["value"]}
+    a = fits[run_dir, "start"]
+    assert {k for k, _ in a} == {"p_top", "p_bottom", "p_wall"}
+    assert {"K_H", "beta_H", "K_NL", "beta_NL"} <= {k for _, k in a}
+    assert fits[kept, "start"] == a
+    # rho_c fitted: the same least-squares problem, solved to its tolerance
+    assert fits[kept, "fit"] == pytest.approx(fits[run_dir, "fit"], rel=1e-4)
+
+
 def test_hertz_constants_scale_with_the_plane_strain_modulus(run_dir, tmp_path):
     """A nonlocal run at nu 0.45 against a Hertz run at nu 0.35: Hertz pressures of one bed
     scale by E/(1 - nu^2) (test_die.py), so the reference's K_H is scaled by
