@@ -324,8 +324,9 @@ def _tail(path, nbytes=4096):
 def hertz_reference(tag):
     """The folder --hertz TAG postprocesses next to, and why it cannot (None if it can): the
     run folder under bench/work, or else the committed bench/results/paper_study/TAG
-    (summary.csv and scene.toml, so a fresh checkout has it; Eq. 6 takes only the pressures,
-    so its K_H, beta_H are the same, while Z's fits then come from the summary's rows)."""
+    (summary.csv and scene.toml, so a fresh checkout has it).  From the latter Eq. 6's K_H,
+    beta_H are the same with rho_c at jamming (*_rhoc_start); with rho_c fitted, Eq. 3 fits
+    it to the summary's Z rows instead of the step files' (bench/README.md)."""
     from gran_petsc.postprocess.reader import PostprocessError, open_run
     for folder in (WD / tag / "run", OUT / tag):
         if (folder / "summary.csv").exists():
@@ -333,8 +334,12 @@ def hertz_reference(tag):
                 model = open_run(folder).model
             except PostprocessError as e:
                 return folder, str(e)
-            return folder, None if model == "hertz" else \
-                f"that run's model is {model}, not hertz"
+            if model != "hertz":
+                return folder, f"that run's model is {model}, not hertz"
+            if folder == OUT / tag:
+                print(f"paper_study: --hertz {tag}: no run folder, so its committed {folder} "
+                      "(summary and scene)")
+            return folder, None
     return None, f"no Hertz run in {WD / tag / 'run'} or {OUT / tag}"
 
 

@@ -225,9 +225,11 @@ def test_comparison_mode_uses_hertz_constants(run_dir, tmp_path):
 
 
 def test_a_summary_only_hertz_reference_gives_the_same_eq6_constants(run_dir, tmp_path):
-    """Eq. 6 takes only the Hertz run's pressures: its summary.csv and scene.toml alone (what
-    bench/paper_study.py commits of a run, and --hertz falls back to) give the nonlocal fit
-    the same K_H, beta_H and so the same K_NL, beta_NL as the whole run folder."""
+    """Eq. 6 takes only the Hertz run's pressures: with rho_c at jamming, its summary.csv and
+    scene.toml alone (what bench/paper_study.py commits of a run, and --hertz falls back to)
+    give the nonlocal fit the same K_H, beta_H and so the same K_NL, beta_NL as the whole run
+    folder.  With rho_c fitted, Eq. 3 fits it to the summary's Z rows instead of the step
+    files' Z: here every step has its file, so the two differ only by the fit's tolerance."""
     nl = _as_nonlocal(run_dir, tmp_path / "nonlocal", lambda r: 1.0 + 2.0 * (r - 0.6))
     kept = tmp_path / "hertz"
     kept.mkdir()
@@ -246,7 +248,6 @@ def test_a_summary_only_hertz_reference_gives_the_same_eq6_constants(run_dir, tm
     assert {k for k, _ in a} == {"p_top", "p_bottom", "p_wall"}
     assert {"K_H", "beta_H", "K_NL", "beta_NL"} <= {k for _, k in a}
     assert fits[kept, "start"] == a
-    # rho_c fitted: the same least-squares problem, solved to its tolerance
     assert fits[kept, "fit"] == pytest.approx(fits[run_dir, "fit"], rel=1e-4)
 
 
