@@ -42,6 +42,7 @@ force statistics (summary.csv is whole).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import shutil
@@ -297,8 +298,11 @@ def main(argv=None):
               130: "interrupted (resume with the same command)"}.get(
         p.returncode, f"killed by signal {-p.returncode}" if p.returncode < 0
         else f"exit {p.returncode}")
-    if p.returncode == 1 and "gran-petsc: interrupted" in _tail(live):
-        status = "interrupted (resume with the same command)"   # mpirun's own code is 1
+    if p.returncode == 1 and ("gran-petsc: interrupted" in _tail(live)
+                              or _run_status(run_dir) == "interrupted"):
+        # mpirun's own code is 1; its output can end before the ranks' last line
+        # (2026-12-18: SIGTERM after step 54, run.json "interrupted", no line in the log)
+        status = "interrupted (resume with the same command)"
     last = rows[-1] if rows else {}
     row = {"tag": tag, "n": args.n, "model": args.model, "nu": args.nu, "np": args.np_,
            "resumed": int(resume), "rc": p.returncode, "status": status,
@@ -319,6 +323,14 @@ def _tail(path, nbytes=4096):
     with open(path, "rb") as fh:
         fh.seek(max(0, fh.seek(0, 2) - nbytes))
         return fh.read().decode(errors="replace")
+
+
+def _run_status(run_dir):
+    """run.json's status ("complete", "interrupted", "failed", ...), or "" without one."""
+    try:
+        return str(json.loads((run_dir / "run.json").read_text()).get("status", ""))
+    except (OSError, ValueError):
+        return ""
 
 
 def hertz_reference(tag):
