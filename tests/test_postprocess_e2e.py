@@ -237,8 +237,8 @@ def test_a_summary_only_hertz_reference_gives_the_same_eq6_constants(run_dir, tm
         shutil.copy(run_dir / f, kept / f)
     fits = {}
     for rho_c in ("start", "fit"):
-        for ref in (run_dir, kept):
-            out = tmp_path / f"{ref.name}_{rho_c}"
+        for ref, name in ((run_dir, "whole"), (kept, "kept")):
+            out = tmp_path / f"{name}_{rho_c}"
             p = _pp(ref, nl, "--out", out, "--rho", "0.62,0.66", "--rho-c", rho_c)
             assert p.returncode == 0, p.stderr
             fits[ref, rho_c] = {(r["pressure"], r["parameter"]): float(r["value"])
