@@ -42,7 +42,6 @@ force statistics (summary.csv is whole).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
 import shutil
@@ -327,9 +326,11 @@ def _tail(path, nbytes=4096):
 
 def _run_status(run_dir):
     """run.json's status ("complete", "interrupted", "failed", ...), or "" without one."""
+    from gran_petsc.errors import UserError
+    from gran_petsc.output import read_run_meta
     try:
-        return str(json.loads((run_dir / "run.json").read_text()).get("status", ""))
-    except (OSError, ValueError):
+        return str(read_run_meta(run_dir).get("status", ""))
+    except UserError:
         return ""
 
 

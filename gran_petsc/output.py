@@ -96,6 +96,21 @@ def _remove(p: Path):
         p.unlink()
 
 
+def read_run_meta(out) -> dict:
+    """run.json of a result directory (scene_hash, version, status: running, complete,
+    interrupted or failed); {} without one.  UserError if it is there but unreadable."""
+    p = Path(out) / "run.json"
+    if not p.exists():
+        return {}
+    try:
+        meta = json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise UserError(f"{p}: unreadable ({e})") from None
+    if not isinstance(meta, dict):
+        raise UserError(f"{p}: unreadable (not a JSON object)")
+    return meta
+
+
 def _prepare(out: Path, scene, resume, overwrite) -> int:
     run_json = out / "run.json"
     if out.exists() and not out.is_dir():
@@ -109,7 +124,7 @@ def _prepare(out: Path, scene, resume, overwrite) -> int:
             _remove(p)
         resume = False
     if resume:
-        meta = json.loads(run_json.read_text())
+        meta = read_run_meta(out)
         if meta.get("scene_hash") != scene.hash:
             raise UserError(f"--resume: {out} was produced by a different scene "
                             f"(hash {meta.get('scene_hash')} != {scene.hash}); "
@@ -468,7 +483,10 @@ class ResultWriter:
             if status == "complete" and (self.out / "jamming.h5").exists():
                 (self.out / "jamming.h5").unlink()
             p = self.out / "run.json"
-            meta = json.loads(p.read_text()) if p.exists() else {}
+            try:
+                meta = read_run_meta(self.out)
+            except UserError:
+                meta = {}  # the status matters more than an unreadable old file
             meta["status"] = status
             tmp = self.out / ".run.json.tmp"
             tmp.write_text(json.dumps(meta, indent=1))

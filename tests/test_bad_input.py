@@ -58,6 +58,26 @@ def test_existing_run_directory_is_refused(tmp_path):
     assert p.returncode == 2 and "holds no run" in p.stderr
 
 
+def test_resume_with_a_corrupt_run_json_is_refused(tmp_path):
+    """A run.json that is not JSON (a disk that filled mid-write of another tool): one line,
+    nothing in the folder touched."""
+    work = tmp_path / "w"
+    shutil.copytree(CORPUS, work)
+    scene = work / "ok.toml"
+    scene.write_text('[material]\nE = 7000.0\nnu = 0.35\n[particles]\nfile = "good_bed.csv"\n'
+                     '[die]\nradius = 1.0\nfinal_density = 0.05\n[load]\nsteps = 1\n')
+    out = work / "o"
+    out.mkdir()
+    (out / "run.json").write_text('{"scene_hash": ')
+    (out / "summary.csv").write_text("keep me")
+    before = sorted((q.name, q.read_bytes()) for q in out.iterdir())
+    p = gran("run", scene, "--out", out, "--resume", check=False)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    assert "run.json: unreadable" in lines[0] and "Traceback" not in p.stderr
+    assert sorted((q.name, q.read_bytes()) for q in out.iterdir()) == before
+
+
 def test_unknown_command_line_option_and_help():
     p = gran("run", "--bogus", check=False)
     assert p.returncode == 2 and "Traceback" not in p.stderr
