@@ -78,6 +78,26 @@ def test_resume_with_a_corrupt_run_json_is_refused(tmp_path):
     assert sorted((q.name, q.read_bytes()) for q in out.iterdir()) == before
 
 
+def test_launcher_help_and_bad_arguments():
+    """./run --help prints its usage (nothing of the script itself); a bad -np or a bare --out
+    is one line and exit 2, before anything is set up or run."""
+    import subprocess
+
+    from conftest import ROOT
+    p = subprocess.run([str(ROOT / "run"), "--help"], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.startswith("gran-petsc launcher:") and "set -e" not in p.stdout
+    assert "./run tests" in p.stdout
+    for args, message in [(["-np", "0"], "-np needs a number of ranks"),
+                          (["default", "-np"], "-np needs a number of ranks"),
+                          (["--out"], "--out needs a directory")]:
+        p = subprocess.run([str(ROOT / "run"), *args], capture_output=True, text=True,
+                           timeout=60)
+        lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+        assert p.returncode == 2 and len(lines) == 1 and message in lines[0], p.stderr
+
+
 def test_unknown_command_line_option_and_help():
     p = gran("run", "--bogus", check=False)
     assert p.returncode == 2 and "Traceback" not in p.stderr
