@@ -609,8 +609,9 @@ class Fire:
                 # step (a second evaluate() was a cache hit that still cost a halo gather
                 # and a reduction)
                 r, res, ev = eq._check(it)
-                if r == 1 and (sysm.nl_frozen or (rtol and nlm.loose > 1.0)):
-                    # the balance counts with gamma_NL solved at x, to TOL2
+                if r == 1 and ((held and sysm.nl_frozen) or (rtol and nlm.loose > 1.0)):
+                    # the balance counts with gamma_NL solved at x, to TOL2 (not when the
+                    # caller froze it: an outer round, or -gran_fallback_nonlocal frozen)
                     sysm.nl_frozen = False
                     if rtol:
                         nlm.tighten()

@@ -416,12 +416,11 @@ def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
     FIRE's 1e-3 (-gran_polish_max_it), reaches the same equilibrium.  When Newton-Krylov
     fails (here: crippled to one iteration, the method first), FIRE on the coupled forces (gamma_NL
     re-solved every 10th iteration and held between, or every iteration) or from the Hertz
-    equilibrium converges to the same equilibrium.  Frozen FIRE
-    solves alternating with gamma_NL solves (outer) converge to a coupled equilibrium too,
-    here another one of the non-unique set near jamming (p_top 6.96 against 7.56 MPa), so
-    only its balance is checked (the punch forces balance: frictionless walls).  FIRE with
-    gamma_NL frozen once does not get there (it hands back where the coupled residual is
-    still large)."""
+    equilibrium converges to the same equilibrium.  FIRE with gamma_NL frozen once does not
+    get there (it hands back where the coupled residual is still large); nor do frozen FIRE
+    solves alternating with gamma_NL solves (outer, the paper's Algorithm 1 with FIRE as the
+    x-solver): here each round's gamma_NL leaves a coupled residual of 0.04-0.12, round after
+    round, and the run stops cleanly (bench/README.md, "Algorithm 1 does not converge")."""
     scene = bed500_scene(0.6201, 1, NONLOCAL)
     method = ("-gran_step_start", "method")
     ref, _ = run_scene(tmp_path, scene, out="ref", timeout=600,
@@ -434,8 +433,7 @@ def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
                         ("fb", crippled + coupled),
                         ("every1", crippled + coupled + ("-gran_fire_nl_every", "1")),
                         ("hertzfirst", crippled),
-                        ("lbfgs", ("-gran_lbfgs_z", "0", "-gran_log_stages")),
-                        ("outer", crippled + ("-gran_fallback_nonlocal", "outer"))):
+                        ("lbfgs", ("-gran_lbfgs_z", "0", "-gran_log_stages"))):
         fb, p = run_scene(tmp_path, scene, out=name, timeout=600, extra=extra)
         if name == "lbfgs":
             assert "stages: lbfgs to 1e-06" in p.stdout   # the Hertz-first stage's
@@ -444,13 +442,16 @@ def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
         assert int(f[1]["newton_its"]) > int(r[1]["newton_its"])   # the fallback did the work
         for a, b in zip(r, f):
             assert float(b["p_top"]) == pytest.approx(float(b["p_bottom"]), rel=1e-6), name
-            if name == "outer":
-                continue
             for key in ("p_top", "p_bottom", "p_wall"):
                 assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5), name
     _, p = run_scene(tmp_path, scene, out="frozen", timeout=600, check=False,
                      extra=crippled + ("-gran_fallback_nonlocal", "frozen"))
     assert p.returncode != 0 and "did not converge" in p.stderr
+    _, p = run_scene(tmp_path, scene, out="outer", timeout=600, check=False,
+                     extra=crippled + ("-gran_fallback_nonlocal", "outer",
+                                       "-gran_nl_max_outer", "8"))
+    assert p.returncode == 3 and "Traceback" not in p.stderr
+    assert "fire DIVERGED_NONLOCAL_OUTER" in p.stderr and "did not converge" in p.stderr
 
 
 def test_generated_nonlocal_bed_jams_and_compacts_on_two_ranks(tmp_path):
