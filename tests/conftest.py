@@ -1,4 +1,8 @@
-"""Shared test helpers: PETSc init, small systems built in-process, mpirun launcher."""
+"""Shared test helpers: PETSc init, small systems built in-process, mpirun launcher.
+
+A test that uses a module-scoped fixture (one expensive run shared by several tests) carries
+@pytest.mark.xdist_group(<its module>): `./run tests` runs pytest-xdist with --dist
+loadgroup, which then keeps the group on one worker, so the run is made once."""
 
 import os
 import subprocess
@@ -156,13 +160,3 @@ def planes_box(lo, hi, moving=None):
     return "\n".join(out)
 
 
-@pytest.hookimpl(tryfirst=True)
-def pytest_collection_modifyitems(items):
-    """Under pytest-xdist (`./run tests` runs two workers, --dist loadgroup): the tests that
-    share a module-scoped fixture (one expensive run) go to one worker, so the run is made
-    once, not once per worker."""
-    for item in items:
-        defs = getattr(item, "_fixtureinfo", None)
-        defs = defs.name2fixturedefs if defs else {}
-        if any(d[-1].scope == "module" for d in defs.values() if d):
-            item.add_marker(pytest.mark.xdist_group(item.module.__name__))

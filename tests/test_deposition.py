@@ -43,6 +43,7 @@ def bed(request):
     return x, r, rc, fz, c
 
 
+@pytest.mark.xdist_group("test_deposition")   # shares the module fixture's run
 def test_no_overlap_and_inside_die(bed):
     x, r, rc, fz, c = bed
     assert x.shape == (len(r), 3) and np.all(np.isfinite(x))
@@ -53,6 +54,7 @@ def test_no_overlap_and_inside_die(bed):
     assert np.any(floor_gap <= TOL) and np.any(pair_gap <= TOL)
 
 
+@pytest.mark.xdist_group("test_deposition")   # shares the module fixture's run
 def test_every_sphere_rests_stably(bed):
     """On the floor, or gravity (+z) is a non-negative combination of its support normals
     (contacts at tangency with spheres placed before it, the wall)."""

@@ -44,6 +44,7 @@ def runs(tmp_path_factory):
     return out
 
 
+@pytest.mark.xdist_group("test_die")   # shares the module fixture's run
 def test_punch_forces_balance_and_particles_in_equilibrium(runs):
     out = runs[1]
     for row in read_summary(out)[1:]:
@@ -65,6 +66,7 @@ def test_punch_forces_balance_and_particles_in_equilibrium(runs):
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("np_", [2, 3])
+@pytest.mark.xdist_group("test_die")   # shares the module fixture's run
 def test_same_result_on_any_rank_count(runs, np_):
     s1, sn = read_summary(runs[1]), read_summary(runs[np_])
     for a, b in zip(s1, sn):
@@ -83,6 +85,7 @@ def test_same_result_on_any_rank_count(runs, np_):
 
 
 
+@pytest.mark.xdist_group("test_die")   # shares the module fixture's run
 def test_hertz_depends_on_nu_only_through_the_plane_strain_modulus(runs, tmp_path):
     """Hertz: P = (4/3) E* sqrt(R*) gamma^(3/2) with E* = E/(1 - nu^2), walls alike, so at
     nu 0.45 the same bed takes the same positions and every force scales by

@@ -598,6 +598,7 @@ def every1(tmp_path_factory):
     return read_summary(out), p.stdout
 
 
+@pytest.mark.xdist_group("test_nonlocal")   # shares the module fixture's run
 def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path, every1):
     """The 5,000-sphere nonlocal study's equilibrium at rho 0.8568 (its step 79) and its next
     increment: the coupled FIRE from the step's Hertz equilibrium, holding gamma_NL for 10
@@ -624,6 +625,7 @@ def test_coupled_fire_hold_halves_in_a_compacted_bed(tmp_path, every1):
                 assert float(r[key]) == pytest.approx(float(a[key]), rel=1e-5), key
 
 
+@pytest.mark.xdist_group("test_nonlocal")   # shares the module fixture's run
 def test_held_gamma_nl_without_lag_needs_no_halving_in_a_compacted_bed(tmp_path, every1):
     """The compacted bed above with gamma_NL swept once per held iteration
     (-gran_fire_nl_held sweep), or solved at every iteration at the last solve's angles
@@ -646,6 +648,7 @@ def test_held_gamma_nl_without_lag_needs_no_halving_in_a_compacted_bed(tmp_path,
                 assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-5), (mode, key)
 
 
+@pytest.mark.xdist_group("test_nonlocal")   # shares the module fixture's run
 def test_loose_gamma_nl_far_from_balance_ends_at_the_same_equilibrium(tmp_path, every1):
     """-gran_fire_nl_rtol: the coupled FIRE's gamma_NL solves stop at max(TOL2, rtol x the
     coupled residual), the balance is checked at TOL2.  On the compacted bed, gamma_NL

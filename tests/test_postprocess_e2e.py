@@ -62,6 +62,7 @@ def processed(run_dir):
     return run_dir / "figures"
 
 
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
 def test_all_figures_and_tables_written(processed):
     for name in FIGURES:
         f = processed / name
@@ -76,6 +77,7 @@ def test_all_figures_and_tables_written(processed):
         assert f"`{name}`" in md
 
 
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
 def test_summary_md_holds_fitted_tables(processed):
     md = (processed / "summary.md").read_text()
     assert "| parameter | fitted [95 % CI] | paper (Hertz) |" in md
@@ -90,6 +92,7 @@ def test_summary_md_holds_fitted_tables(processed):
     assert 0.5 <= val <= 0.62
 
 
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
 def test_numbers_agree_with_the_solver(run_dir, processed):
     """Z-bar recomputed from the contacts (eps 0.005 %, Gap 4R) equals the solver's z_mean;
     the fits in the CSV have finite values inside their intervals."""
@@ -127,6 +130,7 @@ def test_numbers_agree_with_the_solver(run_dir, processed):
     assert len(alphas) >= 4 and all(0.3 <= a <= 6 for a in alphas)
 
 
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
 def test_independent_of_contact_order(run_dir, tmp_path):
     """A result written at another rank count stores contacts in another order (and either
     orientation): shuffle them and get the same statistics."""
@@ -164,6 +168,7 @@ def test_independent_of_contact_order(run_dir, tmp_path):
     assert a.eq3.values == pytest.approx(b.eq3.values, rel=1e-6)
 
 
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
 def test_geometric_coordination_leaves_gamma_nl_out(run_dir, tmp_path):
     """z_mean_geometric counts contacts on the geometric overlap alone: move every contact's
     overlap into gamma_NL (the effective overlap, and so z_mean, unchanged) and it is 0."""
@@ -201,6 +206,7 @@ def _as_nonlocal(run_dir, dst, factor, nu=None):
     return dst
 
 
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
 def test_comparison_mode_uses_hertz_constants(run_dir, tmp_path):
     nl = _as_nonlocal(run_dir, tmp_path / "nonlocal", lambda r: 1.0 + 2.0 * (r - 0.6))
     out = tmp_path / "cmp"
@@ -224,6 +230,7 @@ def test_comparison_mode_uses_hertz_constants(run_dir, tmp_path):
         assert (out / name).stat().st_size > 5000
 
 
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
 def test_a_summary_only_hertz_reference_gives_the_same_eq6_constants(run_dir, tmp_path):
     """Eq. 6 takes only the Hertz run's pressures: with rho_c at jamming, its summary.csv and
     scene.toml alone (what bench/paper_study.py commits of a run, and --hertz falls back to)
@@ -251,6 +258,7 @@ def test_a_summary_only_hertz_reference_gives_the_same_eq6_constants(run_dir, tm
     assert fits[kept, "fit"] == pytest.approx(fits[run_dir, "fit"], rel=1e-4)
 
 
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
 def test_hertz_constants_scale_with_the_plane_strain_modulus(run_dir, tmp_path):
     """A nonlocal run at nu 0.45 against a Hertz run at nu 0.35: Hertz pressures of one bed
     scale by E/(1 - nu^2) (test_die.py), so the reference's K_H is scaled by
@@ -287,6 +295,7 @@ def test_hertz_constants_scale_with_the_plane_strain_modulus(run_dir, tmp_path):
     assert "K_H, beta_H from Hertz run hertz, K_H x 1.1003 for its E, nu" in md
 
 
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
 def test_short_run_writes_na(run_dir, tmp_path):
     short = tmp_path / "short"
     shutil.copytree(run_dir, short, ignore=shutil.ignore_patterns("figures"))
@@ -328,6 +337,7 @@ def test_bad_inputs_one_line_error(tmp_path, setup, needle):
     assert needle in err and "Traceback" not in err and len(err.splitlines()) == 1, err
 
 
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
 def test_bad_option_values(run_dir):
     p = _pp(run_dir, "--eps-tol", "abc")
     assert p.returncode == 2 and "Traceback" not in p.stderr
@@ -338,6 +348,7 @@ def test_bad_option_values(run_dir):
     assert not (run_dir / "never").exists()
 
 
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
 def test_rho_c_fixed_at_the_start(run_dir, tmp_path):
     """--rho-c start fixes Eq. 3's rho_c at the first step's density (a jammed bed's
     jamming density); Eq. 6 uses the same rho_c."""

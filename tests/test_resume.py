@@ -41,6 +41,7 @@ def ref12(tmp_path_factory):
     return tmp / "ref"
 
 
+@pytest.mark.xdist_group("test_resume")   # shares the module fixture's run
 def test_kill_and_resume_gives_the_same_run(tmp_path, ref12):
     (tmp_path / "s.toml").write_text(SCENE)
     ref = ref12
@@ -205,6 +206,7 @@ def test_killed_in_the_critical_zone_resumes_in_it(tmp_path):
 
 
 @pytest.mark.parametrize("np_", [1, 2])
+@pytest.mark.xdist_group("test_resume")   # shares the module fixture's run
 def test_resume_without_the_step_files_keeps_the_displacement_origin(tmp_path, np_, ref12):
     """The checkpoint carries step 0's positions: a folder left with run.json, the scene,
     summary.csv and the checkpoint (step files deleted for disk, or remade from

@@ -65,6 +65,7 @@ def grids(out):
 
 
 # ---------------------------------------------------------------------------- XDMF file
+@pytest.mark.xdist_group("test_xdmf")   # shares the module fixture's run
 def test_xdmf_layout_and_references(result):
     steps = read_steps(result)
     assert steps == [0, 1, 2, 3]
@@ -102,6 +103,7 @@ def test_xdmf_layout_and_references(result):
     assert {"force", "fbar", "radius", "overlap", "gamma_nl", "type"} <= cnames
 
 
+@pytest.mark.xdist_group("test_xdmf")   # shares the module fixture's run
 def test_side_file_contents(result):
     for k in read_steps(result):
         s = load(result, k)
@@ -124,6 +126,7 @@ def test_side_file_contents(result):
         np.testing.assert_allclose(s["side/particles/fbar_max"], fmax)
 
 
+@pytest.mark.xdist_group("test_xdmf")   # shares the module fixture's run
 def test_wall_geometry_die_and_punches(result):
     h0 = load(result, 0)["walls/point"][1, 2]          # initial top punch = die height
     for k in read_steps(result):
@@ -141,6 +144,7 @@ def test_wall_geometry_die_and_punches(result):
     assert load(result, 3)["walls/point"][1, 2] < h0                          # it moved
 
 
+@pytest.mark.xdist_group("test_xdmf")   # shares the module fixture's run
 def test_rewrite_is_atomic_incremental_and_leaves_steps_alone(result, tmp_path):
     out = tmp_path / "copy"
     shutil.copytree(result, out)
@@ -166,6 +170,7 @@ def test_rewrite_is_atomic_incremental_and_leaves_steps_alone(result, tmp_path):
     assert [s for _, s, _ in grids(out)["contacts"]] == [0, 1]
 
 
+@pytest.mark.xdist_group("test_xdmf")   # shares the module fixture's run
 def test_time_falls_back_to_step_number(result, tmp_path):
     out = tmp_path / "nan"
     shutil.copytree(result, out)
@@ -176,6 +181,7 @@ def test_time_falls_back_to_step_number(result, tmp_path):
 
 
 # ---------------------------------------------------------------------------- meshio
+@pytest.mark.xdist_group("test_xdmf")   # shares the module fixture's run
 def test_vtu_export_read_by_meshio(result, tmp_path):
     from gran_petsc.export import export_vtu, read_step_meshio
 
@@ -214,6 +220,7 @@ print("PROBE " + json.dumps(res))
 
 
 @needs_paraview
+@pytest.mark.xdist_group("test_xdmf")   # shares the module fixture's run
 def test_paraview_reads_xdmf(result, tmp_path):
     from gran_petsc.view import run_pvbatch
 
@@ -239,6 +246,7 @@ def test_paraview_reads_xdmf(result, tmp_path):
 
 
 @needs_paraview
+@pytest.mark.xdist_group("test_xdmf")   # shares the module fixture's run
 def test_fig8_png_not_blank(result, tmp_path):
     from gran_petsc.view import view
 
@@ -255,6 +263,7 @@ def test_fig8_png_not_blank(result, tmp_path):
     assert (sat > 0.3).mean() > 1e-3
 
 
+@pytest.mark.xdist_group("test_xdmf")   # shares the module fixture's run
 def test_view_errors(result, tmp_path, monkeypatch):
     from gran_petsc import view as view_mod
     from gran_petsc.errors import UserError
