@@ -52,6 +52,9 @@ class Cascade:
             self.lbfgs.max_it = gopt.get_int("gran_lbfgs_max_it")
             self.lbfgs_z = gopt.get_real("gran_lbfgs_z")
             self.lbfgs_skin = gopt.get_real("gran_lbfgs_skin")
+        self.compacted_hold = (gopt.get_int("gran_fire_nl_every_compacted")
+                               if self.lbfgs is not None else 0)
+        self._compacted = False   # the last Hertz(-first) start's contacts >= -gran_lbfgs_z
         self.log_stages = gopt.get_bool("gran_log_stages")
         self.stages = []   # (method, ftol, iterations, seconds, converged) of the last solve
 
@@ -97,8 +100,9 @@ class Cascade:
         nl = self.system.nonlocal_model
         hertz = nl is None or not nl.active
         lb = None
-        if (self.lbfgs is not None and hertz
-                and self._contacts_per_particle() >= self.lbfgs_z):
+        if self.lbfgs is not None and hertz:
+            self._compacted = self._contacts_per_particle() >= self.lbfgs_z
+        if self.lbfgs is not None and hertz and self._compacted:
             lb = self._lbfgs_first()
             if lb.converged:
                 return lb
@@ -133,6 +137,15 @@ class Cascade:
             finally:
                 nl.active = True
             mode = "coupled"
+        fire = self._fire_solver
+        if not hertz and fire is not None:
+            # a compacted bed: a hold of 10 grows the hold's oscillation from rho ~0.82 on (500
+            # spheres to rho 0.88: 2-38x the iterations of a hold of 5 a step; 40,000 spheres
+            # at rho 0.91: 138 s against 845-1,113 s a step; bench/README.md, "A hold of 5");
+            # near jamming a hold of 5 failed (40,000 spheres, step 0)
+            if self.compacted_hold and pre is None and mode == "coupled":
+                self._compacted = self._contacts_per_particle() >= self.lbfgs_z
+            fire.hold_cap = self.compacted_hold if self._compacted else 0
         self.system.nl_frozen = "frozen" if mode == "frozen" else False
         # -gran_polish_max_it > 0 (Hertz, nonlocal coupled): FIRE to -gran_fallback_ftol, the
         # method polishes with that budget; otherwise (coupled, outer) FIRE converges all the

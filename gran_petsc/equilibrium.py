@@ -539,6 +539,7 @@ class Fire:
         self.dt_max = gopt.get_real("gran_fire_dt_max")
         self.clip_particle = gopt.get_str("gran_fire_clip") == "particle"
         self.nl_every = self.lag_start = gopt.get_int("gran_fire_nl_every")
+        self.hold_cap = 0   # > 0: no solve starts at a longer hold (the cascade's compacted rule)
         self.hold_reset = gopt.get_str("gran_fire_nl_hold_start") == "reset"
         self.nl_held = gopt.get_str("gran_fire_nl_held")   # one of gopt.HELD_MODES
         self.nl_rtol = gopt.get_real("gran_fire_nl_rtol")
@@ -592,7 +593,8 @@ class Fire:
         nlm = sysm.nonlocal_model
         coupled = nlm is not None and nlm.active and not sysm.nl_frozen
         # coupled nonlocal: gamma_NL re-solved every lag-th iteration, held in between
-        lag = self.lag_start if coupled else 1
+        lag = (min(self.lag_start, self.hold_cap) if self.hold_cap else self.lag_start) \
+            if coupled else 1
         held, watch = lag > 1, HoldWatch()
         # far from the balance gamma_NL need not be solved to TOL2 (-gran_fire_nl_rtol):
         # a factor on TOL2 per unit of coupled residual

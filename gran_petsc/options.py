@@ -45,6 +45,10 @@ GRAN_OPTIONS = {
                         "with 0.2 it rebuilds the list every few iterations)"),
     "gran_lbfgs_max_it": ("5000", "-gran_step_start auto: L-BFGS iterations before FIRE takes "
                           "the step over"),
+    "gran_fire_nl_every_compacted": ("5", "nonlocal, -gran_step_start auto: the coupled FIRE "
+                                     "of a step whose start has at least -gran_lbfgs_z "
+                                     "contacts per particle starts at a hold of at most this "
+                                     "many iterations (0: -gran_fire_nl_every, as near jamming)"),
     "gran_polish_max_it": ("0", "once FIRE reached -gran_fallback_ftol (Hertz, nonlocal "
                            "coupled): the method polishes with at most this many iterations; "
                            "if that is not enough (a crawl through a rearrangement), or with "
@@ -147,7 +151,7 @@ CHECKS = {
     "gran_fallback_ftol": ("real", *POSITIVE), "gran_fallback_max_it": ("int", 1, False),
     "gran_step_start": ("fire", "method", "auto"), "gran_polish_max_it": ("int", *NONNEG),
     "gran_lbfgs_z": ("real", *NONNEG), "gran_lbfgs_skin": ("real", *POSITIVE),
-    "gran_lbfgs_max_it": ("int", 1, False),
+    "gran_lbfgs_max_it": ("int", 1, False), "gran_fire_nl_every_compacted": ("int", *NONNEG),
     "gran_fallback_nonlocal": ("hertz-first", "coupled", "frozen", "outer"),
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
     "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),

@@ -454,6 +454,28 @@ def test_coupled_fire_fallback_reaches_the_same_equilibrium(tmp_path):
     assert "fire DIVERGED_NONLOCAL_OUTER" in p.stderr and "did not converge" in p.stderr
 
 
+def test_compacted_step_starts_the_coupled_fire_at_a_hold_of_5(tmp_path):
+    """-gran_step_start auto: a step that starts with -gran_lbfgs_z contacts per particle
+    (here 0: every step) starts its coupled FIRE at a hold of at most
+    -gran_fire_nl_every_compacted (5): the path of -gran_fire_nl_every 5, iteration for
+    iteration; with 0 it keeps -gran_fire_nl_every (10), another path to the same
+    equilibrium (bench/README.md, "A hold of 5 in compacted beds")."""
+    scene = bed500_scene(0.6201, 1, NONLOCAL)
+    z0 = ("-gran_lbfgs_z", "0")
+    runs = {}
+    for name, extra in (("capped", z0), ("every5", z0 + ("-gran_fire_nl_every", "5",
+                                                        "-gran_fire_nl_every_compacted", "0")),
+                        ("uncapped", z0 + ("-gran_fire_nl_every_compacted", "0"))):
+        out, _ = run_scene(tmp_path, scene, out=name, timeout=600, extra=extra)
+        runs[name] = read_summary(out)
+    for a, b, c in zip(runs["capped"], runs["every5"], runs["uncapped"]):
+        assert a["newton_its"] == b["newton_its"] and a["p_top"] == b["p_top"]
+        for key in ("p_top", "p_wall"):
+            assert float(c[key]) == pytest.approx(float(a[key]), rel=1e-5)
+    assert [r["newton_its"] for r in runs["capped"]] != [r["newton_its"]
+                                                         for r in runs["uncapped"]]
+
+
 def test_generated_nonlocal_bed_jams_and_compacts_on_two_ranks(tmp_path):
     """A soak case: the Newton-Krylov polish of the jammed state failed (line search) after
     FIRE's approach; FIRE now converges it to the tolerance first. Every step must balance."""
