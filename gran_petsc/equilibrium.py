@@ -593,8 +593,7 @@ class Fire:
         nlm = sysm.nonlocal_model
         coupled = nlm is not None and nlm.active and not sysm.nl_frozen
         # coupled nonlocal: gamma_NL re-solved every lag-th iteration, held in between
-        lag = (min(self.lag_start, self.hold_cap) if self.hold_cap else self.lag_start) \
-            if coupled else 1
+        lag = min(self.lag_start, self.hold_cap or self.lag_start) if coupled else 1
         held, watch = lag > 1, HoldWatch()
         # far from the balance gamma_NL need not be solved to TOL2 (-gran_fire_nl_rtol):
         # a factor on TOL2 per unit of coupled residual
