@@ -102,10 +102,10 @@ class Cascade:
         lb = None
         if self.lbfgs is not None and hertz:
             self._compacted = self._contacts_per_particle() >= self.lbfgs_z
-        if self.lbfgs is not None and hertz and self._compacted:
-            lb = self._lbfgs_first()
-            if lb.converged:
-                return lb
+            if self._compacted:
+                lb = self._lbfgs_first()
+                if lb.converged:
+                    return lb
         if self.fire_first and self.fallback is not None:
             # Hertz: FIRE to -gran_fallback_ftol, then the method polishes: 1.4x faster than
             # the method first over a 5,000-sphere study's steps 1-44, 2.2x on a 40,000-sphere
