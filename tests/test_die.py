@@ -118,8 +118,8 @@ def test_jamming_on_two_ranks_matches_one(tmp_path):
     ended at p_top 28.6 instead of 25.4 MPa): each step is an equilibrium on both, and at the
     final density the pressures agree within 25 %.  That load steps from one state are the
     same on any rank count is test_same_result_on_any_rank_count."""
-    o1, p1 = run_scene(tmp_path, JAM_SCENE, out="o1", timeout=120)
-    o2, p2 = run_scene(tmp_path, JAM_SCENE, out="o2", np_=2, timeout=120)
+    o1, p1 = run_scene(tmp_path, JAM_SCENE, out="o1")
+    o2, p2 = run_scene(tmp_path, JAM_SCENE, out="o2", np_=2)
 
     def punch_steps(p):
         """(rho, decision) of the punch steps up to the first jammed state."""
@@ -149,8 +149,8 @@ def test_jamming_decides_when_relaxation_is_too_slow(tmp_path):
     With a FIRE budget far too small to relax, the protocol still jams the bed by the
     pressure of the unrelaxed states and solves the jammed state in full: step 0 carries load
     and is in force balance, close to where the generous budget jams it."""
-    o1, _ = run_scene(tmp_path, JAM_SCENE, out="full", timeout=120)
-    o2, _ = run_scene(tmp_path, JAM_SCENE, out="small", timeout=120,
+    o1, _ = run_scene(tmp_path, JAM_SCENE, out="full")
+    o2, _ = run_scene(tmp_path, JAM_SCENE, out="small",
                       extra=("-gran_jam_fire_max_it", "300"))
     a, b = read_summary(o1), read_summary(o2)
     assert len(a) == len(b) == 6
@@ -171,8 +171,8 @@ def test_jamming_predictors_find_the_same_jamming_point(tmp_path):
     only a start: with it or without it (the punch pushes the top layer, the bed follows)
     the bed jams at the same density, step 0 carries load in force balance, and far past
     jamming both carry the same load."""
-    o1, _ = run_scene(tmp_path, JAM_SCENE, out="affine", timeout=120)
-    o2, _ = run_scene(tmp_path, JAM_SCENE, out="none", timeout=120,
+    o1, _ = run_scene(tmp_path, JAM_SCENE, out="affine")
+    o2, _ = run_scene(tmp_path, JAM_SCENE, out="none",
                       extra=("-gran_jam_predictor", "none"))
     a, b = read_summary(o1), read_summary(o2)
     assert len(a) == len(b) == 6
@@ -195,7 +195,7 @@ def test_jamming_stops_creeping_at_the_critical_point(tmp_path):
     40,000 spheres: R/32 steps of 10-15 min, each relaxing to no load).  A high jamming
     pressure and a small FIRE budget put this 64-sphere bed there."""
     scene = JAM_SCENE.replace("[die]", "[jamming]\npressure = 0.05\n[die]")
-    out, p = run_scene(tmp_path, scene, timeout=120, extra=("-gran_jam_fire_max_it", "300"))
+    out, p = run_scene(tmp_path, scene, extra=("-gran_jam_fire_max_it", "300"))
     log = (p.stdout + p.stderr).splitlines()
     assert any("increment at its floor" in line for line in log)
     rows = read_summary(out)
