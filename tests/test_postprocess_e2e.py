@@ -364,3 +364,36 @@ def test_rho_c_fixed_at_the_start(run_dir, tmp_path):
     assert "ρc fixed (the run's first step (--rho-c start))" in md
     assert "fixed: the run's first step (--rho-c start)" in md
 
+
+
+@pytest.mark.xdist_group("test_postprocess_e2e")   # shares the module fixture's run
+def test_steps_results_h5_lacks_take_z_from_the_summary(run_dir, tmp_path):
+    """A run that stores only some steps (output.every > 1, or remade from resume/) fits
+    Eq. 3 to every summary row: summary.csv counts Z with the same eps_tol and Gap, so the
+    fit equals the one with every step stored."""
+    part = tmp_path / "part"
+    shutil.copytree(run_dir, part, ignore=shutil.ignore_patterns("figures"))
+    last = _last_step(run_dir)
+    with h5py.File(part / "results.h5", "r+") as h:
+        for k in list(h["steps"].keys()):
+            if 0 < int(k) < last:
+                del h["steps"][k]
+    for d, out in ((run_dir, tmp_path / "full"), (part, tmp_path / "part_out")):
+        p = _pp(d, "--rho-c", "start", "--out", out)
+        assert p.returncode == 0, p.stdout + p.stderr
+
+    def eq3(out):
+        return {r["parameter"]: r for r in _rows(out / "fit_coordination.csv")
+                if r["law"] == "Eq. 3"}
+    full, got = eq3(tmp_path / "full"), eq3(tmp_path / "part_out")
+    n_rows = len(_rows(run_dir / "summary.csv"))
+    assert int(got["Z_c"]["n"]) == int(full["Z_c"]["n"]) == n_rows
+    for k in ("Z_c", "Z_0", "theta"):
+        assert float(got[k]["value"]) == pytest.approx(float(full[k]["value"]), rel=1e-6)
+    md = (tmp_path / "part_out" / "summary.md").read_text()
+    assert f"results.h5 (2 steps) and summary.csv (the {n_rows - 2} steps not stored" in md
+    # the per-step table keeps a row for every step; h5-only columns are empty where unstored
+    per = [r for r in _rows(tmp_path / "part_out" / "per_step.csv")]
+    assert len(per) == n_rows
+    sens = _rows(tmp_path / "part_out" / "sensitivity.csv")
+    assert sorted(int(float(r["step"])) for r in sens) == [0, last]

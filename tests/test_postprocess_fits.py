@@ -190,6 +190,11 @@ def test_too_few_points_is_reported_not_raised():
     r = F.fit_eq3([0.6, 0.61, 0.62], [6.0, 6.2, 6.3])
     assert not r.ok and r.message == F.NA_FEW and r.fmt("rho_c") == F.NA_FEW
     assert math.isnan(r.get("rho_c"))
+    # a fixed rho_c (--rho-c start) is known even where Z-bar has too few points: Eq. 6
+    # needs only it
+    rf = F.fit_eq3([0.6, 0.61, 0.62], [6.0, 6.2, 6.3], rho_c=0.59)
+    assert not rf.ok and rf.get("rho_c") == 0.59 and rf.fmt("rho_c") == "0.59 (fixed)"
+    assert math.isnan(rf.get("Z_c"))
     assert not F.fit_eq5([6.0, 6.5], [9.0, 9.5], 5.0).ok
     assert not F.fit_eq6_hertz([0.6, 0.61], [1.0, 2.0], 0.58).ok
     assert not F.fit_eq6_hertz(np.linspace(0.6, 0.7, 10), np.ones(10), float("nan")).ok

@@ -67,6 +67,8 @@ class FitResult:
         return self.fixed[k]
 
     def get(self, k, default=float("nan")):
+        if k in self.fixed:        # known whether or not the fit came off
+            return self.fixed[k]
         if not self.ok:
             return default
         try:
@@ -87,10 +89,10 @@ class FitResult:
 
     def fmt(self, k, digits=4):
         """'value [lo, hi]' (or the message when the fit is not available)."""
-        if not self.ok:
-            return self.message or NA_FEW
         if k in self.fixed:
             return f"{_g(self.fixed[k], digits)} (fixed)"
+        if not self.ok:
+            return self.message or NA_FEW
         v = self.values[k]
         lo, hi = self.ci(k)
         tag = " (at bound)" if k in self.at_bound else ""

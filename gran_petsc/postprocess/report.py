@@ -21,6 +21,9 @@ from gran_petsc.postprocess import statistics as S
 from gran_petsc.postprocess.paper import (PAPER_FORCES, coordination_curve, paper_values,
                                           pressure_curve)
 from gran_petsc.postprocess.reader import PostprocessError, Run, describe, open_run
+from gran_petsc.scene import SCHEMA
+
+OUTPUT_DEFAULTS = {key: default for key, _, default, _ in SCHEMA["output"]}
 
 EPS_LIST = (1e-3, 5e-4, 1e-4, 5e-5)       # 0.1, 0.05, 0.01, 0.005 % (paper Fig. 4a)
 GAP_LIST = (1.0, 2.0, 3.0, 4.0)           # in mean radii (paper Fig. 4b)
@@ -260,22 +263,41 @@ def analyze_run(run: Run, opt: Options, chosen_steps=None) -> RunAnalysis:
         arr = np.array(sens)
         an.sens_eps, an.sens_gap = arr[:, :, ig], arr[:, ie, :]
     zs = an.per_step.get("z_mean")
-    if zs is None or not np.any(np.isfinite(zs)):
-        # no contact data: fall back to summary.csv's z_mean (the run's own eps_tol and gap);
-        # the per-step series become the summary rows, h5-based columns mapped by step
-        sm = run.summary
+    stored = zs is not None and bool(np.any(np.isfinite(zs)))
+    sm = run.summary
+    have = {int(k) for k in an.per_step.get("step", [])}
+    steps = [int(k) if math.isfinite(k) else None for k in sm.get("step", [])]  # None: damaged
+    missing = [k for k in steps if k is not None and k not in have]
+    if not stored or (missing and _summary_counts_z_alike(run, opt)):
+        # summary.csv's z_mean stands in for the steps results.h5 lacks (it holds no
+        # contacts, or only every k-th step, or the run was remade from a checkpoint); the
+        # per-step series become the summary rows, h5-based columns mapped by step
         old = an.per_step
         pos = {int(k): q for q, k in enumerate(old.get("step", []))}
-        new = {"step": sm["step"], "rho": sm["rho"], "z_mean": sm["z_mean"]}
+        new = {"step": sm["step"], "rho": sm["rho"]}
         for name, col in old.items():
             if name in new:
                 continue
-            new[name] = np.array([col[pos[int(k)]] if int(k) in pos else np.nan
-                                  for k in sm["step"]], float)
+            new[name] = np.array([col[pos[k]] if k in pos else np.nan for k in steps], float)
+        if stored:
+            h5_z = new["z_mean"]
+            new["z_mean"] = np.where(np.isfinite(h5_z), h5_z, sm["z_mean"])
+            for attr in ("sens_eps", "sens_gap"):
+                a = getattr(an, attr)
+                if a is not None:
+                    b = np.full((len(sm["step"]), a.shape[1]), np.nan)
+                    for q, k in enumerate(steps):
+                        if k in pos:
+                            b[q] = a[pos[k]]
+                    setattr(an, attr, b)
+            an.z_source = (f"results.h5 ({len(pos)} steps) and summary.csv (the "
+                           f"{len(missing)} steps not stored; the same eps_tol and Gap)")
+        else:
+            new["z_mean"] = sm["z_mean"]
+            an.sens_eps = an.sens_gap = None
+            an.z_source = "summary.csv (no contact data in results.h5)"
+            run.notes.append("Z-bar taken from summary.csv: results.h5 holds no contacts")
         an.per_step = new
-        an.sens_eps = an.sens_gap = None
-        an.z_source = "summary.csv (no contact data in results.h5)"
-        run.notes.append("Z-bar taken from summary.csv: results.h5 holds no contacts")
     ps = an.per_step
     an.eq3 = F.fit_eq3(ps["rho"], ps["z_mean"], rho_c=_fixed_rho_c(run, opt))
     zc = an.eq3.get("Z_c")
@@ -285,6 +307,20 @@ def analyze_run(run: Run, opt: Options, chosen_steps=None) -> RunAnalysis:
                                                         np.full(len(ps["rho"]), np.nan)), zc)
     an.seconds = time.perf_counter() - t0
     return an
+
+
+def _summary_counts_z_alike(run: Run, opt: Options):
+    """Whether summary.csv's z_mean counts Z as this analysis does (the run's eps_tol and
+    Gap, scene [output], equal to the options'): only then may its rows stand in for steps
+    results.h5 does not store."""
+    out = run.scene.get("output", {}) if isinstance(run.scene, dict) else {}
+    try:
+        eps = float(out.get("eps_tol", OUTPUT_DEFAULTS["eps_tol"]))
+        gap = float(out.get("gap", OUTPUT_DEFAULTS["gap"]))
+    except (TypeError, ValueError):
+        return False
+    return (math.isclose(eps, opt.eps_tol, rel_tol=1e-12)
+            and math.isclose(gap * run.mean_radius, opt.gap_of(run), rel_tol=1e-9))
 
 
 def _fixed_rho_c(run: Run, opt: Options):
@@ -530,6 +566,8 @@ def write_tables(analyses, out: Path, curve_rows):
             continue
         ps = an.per_step
         for k in range(len(ps["rho"])):
+            if not np.any(np.isfinite(an.sens_eps[k])):     # a step results.h5 lacks
+                continue
             r = {"run": an.label, "step": ps["step"][k], "rho": ps["rho"][k]}
             for a, e in enumerate(an.eps_list):
                 r[f"Z_eps_{_pct(e).replace(' ', '')}"] = an.sens_eps[k, a]
