@@ -21,7 +21,8 @@ skips deposition and jamming: the bed is TAG's step 0 (positions and punch gap, 
 the work folder's jammed_bed.h5; the paper compares both models on one initial bed), and the
 tag gets "_from_TAG"; --start-from BED.h5 takes a bed file that --write-jammed RUN_DIR BED.h5
 wrote from a run's step 0 (results/paper_study/jammed/ keeps the states that take long to
-make), and the tag gets "_from_" and the file's stem.
+make), and the tag gets "_from_" and the file's stem.  --label NAME appends "_NAME": a rerun
+of a kept study (later code, other options) in folders of its own.
 
 The run goes through the CLI (`mpirun -n NP gran-petsc run`), under a wall-clock --budget
 (seconds; the run is stopped there, its converged steps stay); run the same command again
@@ -43,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -219,6 +221,9 @@ def main(argv=None):
                          "Eq. 6 then takes, scaled by E/(1 - nu^2) for another nu (the paper's "
                          "way; without it, Eq. 7's); its run folder, or else its committed "
                          "bench/results/paper_study/TAG (summary and scene)")
+    ap.add_argument("--label", metavar="NAME",
+                    help="append _NAME to the tag: a rerun of a study beside the kept one "
+                         "(e.g. with later code or other options), in folders of its own")
     ap.add_argument("--fresh", action="store_true", help="discard an earlier run of this tag")
     ap.add_argument("--report-only", action="store_true",
                     help="do not run: only postprocess the run as it stands")
@@ -233,6 +238,10 @@ def main(argv=None):
     if args.start_from:
         src = args.start_from
         tag += f"_from_{Path(src).stem if src.endswith('.h5') else src}"
+    if args.label:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", args.label):
+            ap.error(f"--label {args.label!r}: letters, digits, '_', '.', '-' only")
+        tag += f"_{args.label}"
     wd, out = WD / tag, OUT / tag
     run_dir = wd / "run"
     hertz = None
