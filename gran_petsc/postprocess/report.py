@@ -274,22 +274,22 @@ def analyze_run(run: Run, opt: Options, chosen_steps=None) -> RunAnalysis:
         # per-step series become the summary rows, h5-based columns mapped by step
         old = an.per_step
         pos = {int(k): q for q, k in enumerate(old.get("step", []))}
+        row = np.array([pos.get(k, -1) for k in steps], int)   # each summary row's h5 row
+
+        def by_step(a):   # rows of a (per stored step) at the summary's steps, nan elsewhere
+            a = np.asarray(a, float)
+            return np.where((row >= 0).reshape((-1,) + (1,) * (a.ndim - 1)),
+                            a[np.maximum(row, 0)] if len(a) else np.nan, np.nan)
+
         new = {"step": sm["step"], "rho": sm["rho"]}
         for name, col in old.items():
-            if name in new:
-                continue
-            new[name] = np.array([col[pos[k]] if k in pos else np.nan for k in steps], float)
+            if name not in new:
+                new[name] = by_step(col)
         if stored:
             h5_z = new["z_mean"]
             new["z_mean"] = np.where(np.isfinite(h5_z), h5_z, sm["z_mean"])
-            for attr in ("sens_eps", "sens_gap"):
-                a = getattr(an, attr)
-                if a is not None:
-                    b = np.full((len(sm["step"]), a.shape[1]), np.nan)
-                    for q, k in enumerate(steps):
-                        if k in pos:
-                            b[q] = a[pos[k]]
-                    setattr(an, attr, b)
+            if an.sens_eps is not None:
+                an.sens_eps, an.sens_gap = by_step(an.sens_eps), by_step(an.sens_gap)
             an.z_source = (f"results.h5 ({len(pos)} steps) and summary.csv (the "
                            f"{len(missing)} steps not stored; the same eps_tol and Gap)")
         else:
