@@ -221,3 +221,14 @@ def test_interval_coverage_is_close_to_95_percent():
         hits["theta"] += r3.contains("theta", PAPER_EQ3["theta"])
         hits["rho_c"] += r3.contains("rho_c", PAPER_EQ3["rho_c"])
     assert min(hits.values()) >= 34, hits
+
+
+def test_log_axis_fit_lines_start_at_the_data():
+    """fig5 (b): a series that holds rho_c itself (the jammed step) starts the fitted lines at
+    half the smallest positive rho - rho_c, not at the 1e-6 floor decades left of the data."""
+    from gran_petsc.postprocess.figures import _log_start
+    rc = 0.6397
+    rho = np.array([rc, rc + 0.0029, rc + 0.0058, 0.9])
+    assert _log_start(rho, rc) == pytest.approx(0.5 * 0.0029)
+    assert _log_start(np.array([rc - 0.01, np.nan, rc + 0.02]), rc) == pytest.approx(0.01)
+    assert _log_start(np.array([rc - 0.01]), rc) == 1e-6

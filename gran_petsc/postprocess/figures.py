@@ -171,6 +171,15 @@ def fig_sensitivity(analyses, out, dpi, figures):
           figures)
 
 
+def _log_start(rho, rc):
+    """Where a fitted line starts on the log axis of rho - rho_c: half the smallest positive
+    distance in the data (a series that holds rho_c itself, or points below it, would
+    otherwise start the line at the 1e-6 floor, decades left of the data)."""
+    d = np.asarray(rho, float) - rc
+    d = d[np.isfinite(d) & (d > 0)]
+    return max(0.5 * d.min(), 1e-6) if len(d) else 1e-6
+
+
 def fig_pressures(analyses, out, dpi, figures):
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
     marks = {"p_top": ("o", "-", "top punch"), "p_bottom": ("^", "-.", "bottom punch"),
@@ -190,7 +199,7 @@ def fig_pressures(analyses, out, dpi, figures):
                 a2.loglog(d[ok], p[ok], mk, ms=3, mfc="none", color=_c(k))
             if res is not None and res.ok:
                 rr = np.linspace(rc + 1e-6, rho.max(), 300)
-                rr_log = np.geomspace(max(0.5 * (rho.min() - rc), 1e-6), rho.max() - rc, 200)
+                rr_log = np.geomspace(_log_start(rho, rc), rho.max() - rc, 200)
                 vals = {**res.fixed, **res.values}
                 y = F.eq6(rr, rc, vals["K_H"], vals["beta_H"], vals.get("K_NL", 0.0),
                           vals.get("beta_NL", 2.0))
@@ -210,12 +219,12 @@ def fig_pressures(analyses, out, dpi, figures):
                         zorder=0,
                         label=f"paper Eq. 6, ν={an.run.nu0:g}, {an.run.model} ({name})")
         if math.isfinite(rc) and math.isfinite(an.run.E0):
-            if len(rho):
+            if len(rho) and rho.max() > rc:
                 rr = np.linspace(rc + 1e-6, rho.max(), 200)
                 k7 = F.eq7_k_h(an.run.E0, an.run.nu0)
                 a1.plot(rr, k7 * (rr - rc) ** 1.5, ":", color=_c(k), lw=1,
                         label=f"Eq. 7: K_H={k7:.0f} MPa, β=3/2")
-                dd = np.geomspace(max(0.5 * (rho.min() - rc), 1e-6), rho.max() - rc, 100)
+                dd = np.geomspace(_log_start(rho, rc), rho.max() - rc, 100)
                 a2.loglog(dd, k7 * dd ** 1.5, ":", color=_c(k), lw=1)
     a1.set_xlabel("ρ")
     a1.set_ylabel("pressure (MPa)")
