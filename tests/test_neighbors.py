@@ -105,3 +105,8 @@ def test_drift_is_half_the_two_largest_over_ranks():
     assert neighbors.drift([[0.3, 0.25], [0.2, 0.0]]) == 0.275
     assert list(neighbors.top_two(np.array([0.1]))) == [0.1, 0.0]
     assert list(neighbors.top_two(np.array([0.1, 0.5, 0.3, 0.2]))) == [0.5, 0.3]
+    # a tie, the maximum at either end, and against a full sort
+    assert list(neighbors.top_two(np.array([0.4, 0.1, 0.4]))) == [0.4, 0.4]
+    assert list(neighbors.top_two(np.array([0.1, 0.2, 0.9]))) == [0.9, 0.2]
+    u = np.random.default_rng(3).random(1001)
+    assert list(neighbors.top_two(u)) == list(np.sort(u)[::-1][:2])
