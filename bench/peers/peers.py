@@ -202,8 +202,9 @@ class Backend:
     def zero_v(self):
         self.command("velocity all set 0.0 0.0 0.0")
 
-    def relax(self, n, pre, ftol_abs):
-        """Advance the relaxation by n iterations (damped MD here)."""
+    def relax(self, n, pre, ftol_abs, seconds=None):
+        """Advance the relaxation by n iterations (damped MD here; the chunk is short, so the
+        driver's time cap between chunks is enough)."""
         self.run(n, pre=pre)
 
 
@@ -303,7 +304,11 @@ class LammpsFireBackend(LammpsBackend):
     def zero_v(self):
         pass  # every minimize starts FIRE from rest
 
-    def relax(self, n, pre, ftol_abs):
+    def relax(self, n, pre, ftol_abs, seconds=None):
+        # one minimize is one chunk (FIRE restarts from rest at each): LAMMPS's own timer
+        # holds it to the step's time cap
+        if seconds is not None:
+            self.command(f"timer timeout {max(seconds, 1.0):.0f}")
         self.command(f"minimize 0.0 {ftol_abs:.10g} {n} {10 * n}")
 
 
@@ -529,7 +534,9 @@ def run(args):
             c1 = time.process_time()
             t0 = time.perf_counter()
             n0 = be.ntimestep()
-            be.relax(args.chunk, pre, 0.5 * tol * f_ref)
+            cap = args.max_seconds if (k == len(gaps) or args.max_seconds_mid is None) \
+                else args.max_seconds_mid
+            be.relax(args.chunk, pre, 0.5 * tol * f_ref, cap - t_run)
             t_run += time.perf_counter() - t0
             cpu += time.process_time() - c1
             md += be.ntimestep() - n0
@@ -538,8 +545,6 @@ def run(args):
             e = ev.evaluate(be.gather("x"), top)
             f_ref = e["f_mean"]
             t_chk += time.perf_counter() - t0
-            cap = args.max_seconds if (k == len(gaps) or args.max_seconds_mid is None) \
-                else args.max_seconds_mid
             conv = e["residual"] < tol
             stop = conv or md >= args.max_steps or t_run >= cap
             if comm is not None and size > 1:
