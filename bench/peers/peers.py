@@ -516,6 +516,8 @@ def run(args):
     for k, gap in enumerate(gaps, 1):
         top = die.bottom + gap
         tol = args.tol if (k == len(gaps) or args.tol_mid is None) else args.tol_mid
+        cap = args.max_seconds if (k == len(gaps) or args.max_seconds_mid is None) \
+            else args.max_seconds_mid
         t_run = t_chk = 0.0
         c0 = time.process_time()
         t0 = time.perf_counter()
@@ -534,8 +536,6 @@ def run(args):
             c1 = time.process_time()
             t0 = time.perf_counter()
             n0 = be.ntimestep()
-            cap = args.max_seconds if (k == len(gaps) or args.max_seconds_mid is None) \
-                else args.max_seconds_mid
             be.relax(args.chunk, pre, 0.5 * tol * f_ref, cap - t_run)
             t_run += time.perf_counter() - t0
             cpu += time.process_time() - c1
