@@ -379,9 +379,10 @@ def written_state(out, rho, die_radius):
 def system_at_rho(scene_path, src, rho, comm):
     """(die, system): a paper-study scene's bed at the positions of src compressed
     affinely in z to rho, as a load step's predictor does.  src: a jamming_diag --save file
-    or a jamming.h5 (x, attrs height), or a run's checkpoint.h5 (particles/x at its attrs
-    rho; its die_height is the path's start, the jammed height, not the step's: compressing
-    from it, before 2026-12-15 07:15, overcompressed the bed).  Call after petsc4py.init."""
+    or a jamming.h5 (x, attrs height), a jammed bed (bed/x at its die_height), or a run's
+    checkpoint.h5 (particles/x at its attrs rho; its die_height is the path's start, the
+    jammed height, not the step's: compressing from it, before 2026-12-15 07:15,
+    overcompressed the bed).  Call after petsc4py.init."""
     import h5py
 
     from gran_petsc import options as gopt
@@ -396,9 +397,11 @@ def system_at_rho(scene_path, src, rho, comm):
     with h5py.File(src, "r") as f:
         if "height" in f.attrs:
             h0 = float(f.attrs["height"])
+        elif "bed" in f:   # a jammed bed (paper_study.py --write-jammed)
+            h0 = float(f["bed"].attrs["die_height"])
         else:
             h0 = die.height_for(bed.solid_volume(), float(f.attrs["rho"]))
-        x = f["x"][...] if "x" in f else f["particles/x"][...]
+        x = f["x"][...] if "x" in f else f["bed/x"][...] if "bed" in f else f["particles/x"][...]
     h = die.height_for(bed.solid_volume(), rho)
     x[:, 2] = die.bottom + (x[:, 2] - die.bottom) * (h / h0)
     die = Die(die.radius, die.center, die.bottom, h)

@@ -7,8 +7,8 @@
         --stages fire:1e-3:20000,lm:1e-6:300,fire:1e-6:20000,lm:1e-6:300 --save s063.h5
 
 State: the jamming checkpoint (jamming.h5) of a paper-study run (--run, default the 40,000
-Hertz nu 0.35 run under bench/work/paper_study/), or (--load) a state written by --save or a
-run's checkpoint.h5 (a converged load step),
+Hertz nu 0.35 run under bench/work/paper_study/), or (--load) a state written by --save, a
+jammed bed (paper_study.py --write-jammed) or a run's checkpoint.h5 (a converged load step),
 compressed affinely in z to --rho.  Each stage method:ftol:max_it (fire, lm, or any
 -gran_method) runs from where the previous one stopped; one line per stage (converged, reason,
 iterations, force residual, p_top, seconds).  At the end: how many particles carry a net force

@@ -13,6 +13,7 @@ import numpy as np
 from scipy import sparse
 
 from gran_petsc.laws import contact_radius, hertz_constant
+from gran_petsc.rows import norms
 
 
 @dataclass
@@ -54,7 +55,13 @@ class Contacts:
         self.weight = np.where(self.owned_a & self.owned_b, 1.0, 0.5)
         self.rsum = r_local[a] + r_local[b]
         n_walls = int(self.ww.max()) + 1 if len(self.ww) else 0
-        self._wall_sel = [np.flatnonzero(self.ww == w) for w in range(n_walls)]
+        # find_wall_candidates groups the candidates by wall: slices, not index arrays (the
+        # gathers and scatters with index arrays were ~6 % of an evaluation at 40,000)
+        if np.all(self.ww[1:] >= self.ww[:-1]):
+            cut = np.searchsorted(self.ww, np.arange(n_walls + 1))
+            self._wall_sel = [slice(cut[w], cut[w + 1]) for w in range(n_walls)]
+        else:
+            self._wall_sel = [np.flatnonzero(self.ww == w) for w in range(n_walls)]
         # owned particle <- its contacts (pairs 0..m-1, walls m..): -1 for the a end and for
         # walls, +1 for the b end; one sparse product scatters forces (and |.| stiffnesses)
         m, k = len(a), len(p)
@@ -74,14 +81,14 @@ class Contacts:
         # np.take gathers rows 3x faster than fancy indexing; in-place ops spare temporaries
         dx = np.take(x, self.a, axis=0)
         dx -= np.take(x, self.b, axis=0)
-        d = np.sqrt(np.einsum("ij,ij->i", dx, dx))
+        d = norms(dx)
         n = np.divide(dx, d[:, None], out=dx)
         gamma = self.rsum - d
         k = len(self.wp)
         nw, gw, cw, aw = np.empty((k, 3)), np.empty(k), np.empty(k), np.empty((k, 3))
         for wall, sel in zip(walls, self._wall_sel):
-            if len(sel):
-                p = self.wp[sel]
+            p = self.wp[sel]
+            if len(p):
                 gw[sel], nw[sel], cw[sel] = wall.contact(x[p], self.r[p])
                 aw[sel] = wall.axis
         return n, d, gamma, nw, gw, cw, aw
@@ -100,7 +107,10 @@ class Contacts:
     # scatter ----------------------------------------------------------------------------
     def gradient(self, s: ContactState) -> np.ndarray:
         """Energy gradient (= minus net contact force) on owned particles [n_owned, 3]."""
-        f = np.concatenate([s.P[:, None] * s.n, s.Pw[:, None] * s.nw])
+        m = len(s.P)
+        f = np.empty((m + len(s.Pw), 3))   # filled in place: a concatenation copied m x 3
+        np.multiply(s.P[:, None], s.n, out=f[:m])
+        np.multiply(s.Pw[:, None], s.nw, out=f[m:])
         return np.asarray(self._scatter @ f)
 
     def particle_stiffness(self, s: ContactState) -> np.ndarray:

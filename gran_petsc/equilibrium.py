@@ -28,6 +28,7 @@ from petsc4py import PETSc
 
 from gran_petsc import options as gopt
 from gran_petsc.parallel import log
+from gran_petsc.rows import norms
 
 METHODS = {
     "newtontr": ("snes", {"snes_type": "newtontr", "ksp_type": "cg", "pc_type": "jacobi"}),
@@ -360,7 +361,7 @@ class LevenbergMarquardt:
         the stiff part of the step instead of shrinking every particle's step with lambda,
         and keeps every trial point inside the Verlet skin."""
         a = s.getArray().reshape(-1, 3)
-        n = np.sqrt(np.einsum("ij,ij->i", a, a))
+        n = norms(a)
         big = n > rmax
         if big.any():
             a[big] *= (rmax / n[big])[:, None]
@@ -647,7 +648,8 @@ class Fire:
                     if n_pos > self.N_DELAY:
                         dt = min(dt * self.F_INC, dt_max)
                         alpha *= self.F_ALPHA
-                    v = (1 - alpha) * v + alpha * (np.sqrt(vv / aa) if aa > 0 else 0.0) * a
+                    v *= 1 - alpha   # in place: the same values, two temporaries fewer
+                    v += alpha * (np.sqrt(vv / aa) if aa > 0 else 0.0) * a
                 else:
                     n_pos = 0
                     dt = max(dt * self.F_DEC, dt_min)
@@ -682,8 +684,8 @@ class Fire:
                     big = np.abs(step).max(initial=0.0)
                     clipped = xo + step * min(1.0, dmax / big) if big > 0 else xo
                 # before the step: the evaluation's, unless FIRE just stepped back
-                u = np.maximum(ev.disp if P > 0 else nl.displacements(xo),
-                               nl.displacements(clipped))
+                after = nl.displacements(clipped)
+                u = np.maximum(ev.disp if P > 0 else nl.displacements(xo), after)
                 moved, big = sysm.drift(u, big)
                 if big > dmax:
                     if not self.clip_particle:
@@ -693,6 +695,10 @@ class Fire:
                 del x, xo
                 if moved > 0.5 * sysm.margin:
                     sysm.rebuild()
+                elif self.clip_particle:
+                    # x is clipped to the last bit (the same sum): the next evaluation's
+                    # displacements are these (the particle clip's step is the one taken)
+                    sysm.hint_displacements(after)
                 it += 1
         finally:
             if rtol:
@@ -780,7 +786,7 @@ class Lbfgs:
                 mem = []   # not a descent direction: forget the curvature pairs
             x0 = sysm.X.getArray().copy()
             xo = x0.reshape(-1, 3)
-            big = part.max(float(np.sqrt(np.einsum("ij,ij->i", d, d)).max(initial=0.0)))
+            big = part.max(float(norms(d).max(initial=0.0)))
             alpha = min(1.0, dmax / big) if big > 0 else 1.0
             # the trial points x0 + a d, a <= alpha, stay within the larger of the
             # displacements since the build at a = 0 and a = alpha (convex in a): rebuild

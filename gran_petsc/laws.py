@@ -24,7 +24,13 @@ def hertz(nH, delta):
     """P = nH delta_+^(3/2), dP/ddelta = 3/2 nH delta_+^(1/2)."""
     pos = np.maximum(delta, 0.0)
     root = np.sqrt(pos)
-    return nH * pos * root, 1.5 * nH * root
+    # (nH pos) root and (1.5 nH) root, in place: the same values to the last bit (a
+    # Newton-Krylov step of tests/test_nonlocal.py sits on round-off) with fewer temporaries
+    P = np.multiply(nH, pos)
+    P *= root
+    dP = np.multiply(1.5, nH)
+    dP *= root
+    return P, dP
 
 
 def contact_radius(r_star, delta):

@@ -19,10 +19,18 @@ from gran_petsc.assembly import Stiffness
 from gran_petsc.contacts import Contacts, ContactState
 from gran_petsc.laws import get_law, hertz_constant
 from gran_petsc.parallel import Halo, Partition
+from gran_petsc.rows import sq_norms
 
 EV_DETECT = PETSc.Log.Event("GranContactDetect")
 EV_CONTACT = PETSc.Log.Event("GranContactEval")
 EV_ASSEMBLY = PETSc.Log.Event("GranAssembly")
+
+
+def _same(x0, x):
+    """x0 == x, all rows: a few rows first, since FIRE moves every particle at every
+    iteration and a full comparison of each cached state cost ~5 % of an evaluation."""
+    return (x0.shape == x.shape and np.array_equal(x0[:8], x[:8])
+            and np.array_equal(x0, x))
 
 
 @dataclass
@@ -80,6 +88,7 @@ class ParticleSystem:
         self.nl_frozen = False
         self.halo = self.contacts = self._K = None
         self._cache = []
+        self._disp_hint = None   # the next evaluation's displacements (hint_displacements)
         self.rebuilds = 0   # list builds so far (the stage log reports them per solver)
 
     # layout ---------------------------------------------------------------------------
@@ -93,11 +102,13 @@ class ParticleSystem:
     def set_walls(self, walls):
         self.walls = list(walls)
         self._cache = []
+        self._disp_hint = None
 
     def rebuild(self):
         """New halo, candidate list, contacts and matrix pattern at the current X."""
         EV_DETECT.begin()
         self.rebuilds += 1
+        self._disp_hint = None   # displacements from the last list's build
         if self.halo is not None:
             self.halo.destroy()
         if self._K is not None:
@@ -134,6 +145,7 @@ class ParticleSystem:
         freezes it during an x-step), or with frozen="sweep" swept once from it, or with
         frozen="angles" solved at the last solve's angles (the coupled FIRE's held
         iterations, -gran_fire_nl_held)."""
+        hint, self._disp_hint = self._disp_hint, None   # for this call only
         X = self.X if X is None else X
         frozen = self.nl_frozen if frozen is None else frozen
         assert frozen is False or frozen in gopt.HELD_MODES, frozen
@@ -141,7 +153,7 @@ class ParticleSystem:
         nl = self.nonlocal_model
         tag = (frozen, nl.version) if nl is not None and nl.active else None
         hit = next((k for k, (ev, t) in enumerate(self._cache)
-                    if t == tag and np.array_equal(ev.x, x)), -1)
+                    if t == tag and _same(ev.x, x)), -1)
         # a hit must be the same on every rank (a rank whose particles did not move would
         # otherwise skip the collectives below while the others enter them)
         hi, neg_lo = self.part.max_array([hit, -hit])
@@ -168,10 +180,11 @@ class ParticleSystem:
             state = c.forces(*geom)
         grad = c.gradient(state)
         fsum, cnt = c.force_sums(state)
-        g2 = np.einsum("ij,ij->i", grad, grad)
+        g2 = sq_norms(grad)
         gmax = float(np.sqrt(g2.max())) if len(grad) else 0.0
         finite = bool(np.isfinite(gmax) and np.isfinite(fsum)) and not fold
-        disp = c.nl.displacements(x[:self.n_owned])
+        disp = (hint if hint is not None and X is self.X
+                else c.nl.displacements(x[:self.n_owned]))
         # one collective for the sums, the maximum and the list's drift (neighbors.py)
         rows = self.part.gather_rows([fsum, cnt, 0.0 if finite else 1.0, g2.sum(),
                                       gmax if np.isfinite(gmax) else np.inf,
@@ -183,6 +196,12 @@ class ParticleSystem:
         self._cache = ([(ev, tag)] + self._cache)[:3]
         EV_CONTACT.end()
         return ev
+
+    def hint_displacements(self, disp: np.ndarray):
+        """The owned displacements since the list build at X as it is now, computed by the
+        caller (FIRE, at the position it stepped to): the next evaluate() of X uses them
+        instead of computing them again, if nothing else is evaluated first."""
+        self._disp_hint = disp
 
     def mean_stiffness(self, ev: Evaluation) -> float:
         s = ev.state

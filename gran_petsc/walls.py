@@ -17,6 +17,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from gran_petsc.errors import UserError
+from gran_petsc.rows import norms
 
 
 def _unit(v, what):
@@ -62,7 +63,7 @@ class Cylinder:
     def _radial(self, x):
         v = x - self.point
         vp = v - np.outer(v @ self.axis, self.axis)
-        rp = np.linalg.norm(vp, axis=1)
+        rp = norms(vp)
         return vp, rp
 
     def distance(self, x):

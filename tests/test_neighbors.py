@@ -110,3 +110,58 @@ def test_drift_is_half_the_two_largest_over_ranks():
     assert list(neighbors.top_two(np.array([0.1, 0.2, 0.9]))) == [0.9, 0.2]
     u = np.random.default_rng(3).random(1001)
     assert list(neighbors.top_two(u)) == list(np.sort(u)[::-1][:2])
+
+
+def test_find_pairs_is_every_close_pair_in_petsc_order():
+    """The candidate pairs are exactly those closer than R_a + R_b + margin with an owned end,
+    each once with petsc(a) < petsc(b), sorted by (petsc a, petsc b) whatever the local order
+    (the order fixes the summation order, so that np 1 and np 2 agree to the last bit)."""
+    bed, _ = _bed(seed=7)
+    rng = np.random.default_rng(3)
+    petsc = rng.permutation(bed.n)          # local index -> PETSc index, shuffled
+    n_owned, margin = 200, 0.6              # the rest play ghosts
+    a, b = neighbors.find_pairs(bed.x, bed.r, petsc, n_owned, margin)
+    d = np.linalg.norm(bed.x[:, None] - bed.x[None], axis=2)
+    close = d < bed.r[:, None] + bed.r[None] + margin
+    i, j = np.nonzero(np.triu(close, 1) & ((np.arange(bed.n) < n_owned)[:, None]
+                                          | (np.arange(bed.n) < n_owned)[None]))
+    want = sorted((min(petsc[p], petsc[q]), max(petsc[p], petsc[q])) for p, q in zip(i, j))
+    assert len(want) > 500
+    assert list(zip(petsc[a].tolist(), petsc[b].tolist())) == want
+
+
+def test_row_norms():
+    from gran_petsc.rows import norms, sq_norms
+
+    v = np.random.default_rng(0).normal(size=(1000, 3))
+    assert np.allclose(norms(v), np.linalg.norm(v, axis=1), rtol=1e-15, atol=0)
+    assert np.allclose(sq_norms(v), (v * v).sum(axis=1), rtol=1e-15, atol=0)
+
+
+def test_fire_hands_on_the_displacements_it_computed():
+    """FIRE computes each step's displacements since the build (for the list's drift) and
+    hands them to the next evaluation: they are those of the position it stepped to, to
+    the last bit, through rebuilds (a squeezed bed in a closed box relaxes)."""
+    from gran_petsc.equilibrium import Equilibrium
+
+    bed, walls = _bed()
+    x = bed.x * 0.8                                   # overlaps of ~0.04 radii
+    walls = [Plane("floor", np.array([0, 0, x[:, 2].min() - 0.9]), np.array([0.0, 0.0, 1.0])),
+             Plane("top", np.array([0, 0, x[:, 2].max() + 0.9]), np.array([0.0, 0.0, -1.0])),
+             Cylinder("die", np.array([0.0, 0.0, 0.0]), np.array([0, 0, 1.0]),
+                      float(np.hypot(x[:, 0], x[:, 1]).max()) + 0.9)]
+    bed = Bed(x, bed.r, bed.species)
+    s = ParticleSystem(MPI.COMM_WORLD, bed, [Material(100.0, 0.3)], walls, skin=0.4)
+    s.rebuild()
+    checked = []
+    hint = s.hint_displacements
+
+    def check(disp):
+        checked.append(np.array_equal(disp, s.contacts.nl.displacements(s.x_owned())))
+        hint(disp)
+
+    s.hint_displacements = check
+    eq = Equilibrium(s, method="fire")
+    eq.ftol, eq.max_it = 1e-12, 250
+    eq.solve()
+    assert len(checked) > 200 and all(checked) and s.rebuilds > 3
