@@ -530,7 +530,7 @@ class Fire:
     at the final x.
     """
 
-    N_DELAY, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.25, 0.99
+    N_DELAY, F_INC, F_DEC, F_ALPHA = 5, 1.1, 0.5, 0.99
     rebuilds_itself = True   # the Verlet list, as it goes (the SNES/TAO solvers stall at its edge)
 
     def __init__(self, eq):
@@ -538,6 +538,7 @@ class Fire:
         self.mass = gopt.get_str("gran_fire_mass")
         self.restart = gopt.get_int("gran_fire_restart")
         self.dt_max = gopt.get_real("gran_fire_dt_max")
+        self.alpha0 = gopt.get_real("gran_fire_alpha0")
         self.clip_particle = gopt.get_str("gran_fire_clip") == "particle"
         self.nl_every = self.lag_start = gopt.get_int("gran_fire_nl_every")
         self.hold_cap = 0   # > 0: no solve starts at a longer hold (the cascade's compacted rule)
@@ -572,7 +573,7 @@ class Fire:
     def _at_rest(self, n, dt0):
         """FIRE's start state (velocities, dt, alpha, positive-power count): at the start and
         at each restart."""
-        return np.zeros((n, 3)), dt0, self.ALPHA0, 0
+        return np.zeros((n, 3)), dt0, self.alpha0, 0
 
     def solve(self):
         eq, sysm = self.eq, self.eq.system
@@ -653,7 +654,7 @@ class Fire:
                 else:
                     n_pos = 0
                     dt = max(dt * self.F_DEC, dt_min)
-                    alpha = self.ALPHA0
+                    alpha = self.alpha0
                     x -= 0.5 * dt * v.ravel()     # half step back (FIRE 2.0)
                     v[:] = 0.0
                     self.counts[1] += 1

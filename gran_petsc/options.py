@@ -80,6 +80,10 @@ GRAN_OPTIONS = {
                        "mean radii is shortened: particle (only the particles that would move "
                        "too far) or global (the whole step, every particle; 40,000 spheres at "
                        "rho 0.78-0.79: 21 % more time over 6 load steps)"),
+    "gran_fire_alpha0": ("0.25", "FIRE: the velocity mixing alpha at the start, after each "
+                         "downhill stop (P <= 0) and each restart (FIRE 2.0: 0.25; FIRE 1.0: "
+                         "0.1, on the 5,000-sphere study 4 % less time, within the spread of "
+                         "paths)"),
     "gran_fire_dt_max": ("1.0", "FIRE, stiffness masses: largest time step (the "
                          "preconditioned system's eigenvalues are at most 2: stable below "
                          "1.41; near jamming, 500 spheres, 1.2 took as many iterations, "
@@ -156,6 +160,7 @@ CHECKS = {
     "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
     "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),
     "gran_fire_dt_max": ("real", *POSITIVE), "gran_fire_clip": ("particle", "global"),
+    "gran_fire_alpha0": ("real", *POSITIVE),
     "gran_fire_nl_held": HELD_MODES,
     "gran_fire_nl_hold_start": ("carried", "reset"), "gran_fire_nl_rtol": ("real", *NONNEG),
     "gran_skin": ("real", *POSITIVE), "gran_lbfgs_m": ("int", 1, False),

@@ -113,6 +113,7 @@ def test_unknown_command_line_option_and_help():
     ("-gran_step_start", "lm", "expected one of fire, method, auto"),
     ("-gran_polish_max_it", "-1", "-gran_polish_max_it '-1': expected an integer >= 0"),
     ("-gran_fire_restart", "-5", "-gran_fire_restart '-5': expected an integer >= 0"),
+    ("-gran_fire_alpha0", "0", "-gran_fire_alpha0 '0': expected a finite number > 0"),
     ("-gran_fire_nl_every", "0", "-gran_fire_nl_every '0': expected an integer >= 1"),
     ("-gran_fire_nl_held", "lagged", "expected one of frozen, sweep, angles"),
     ("-gran_fire_nl_hold_start", "kept", "expected one of carried, reset"),
