@@ -93,6 +93,7 @@ class Equilibrium:
         self.monitor = gopt.get_bool("gran_monitor")
         self.solver = None
         self._lin_its = 0
+        self._snes_norms = None   # the last SNES iteration's (|x|, |F|) (_snes_test)
 
     # callbacks ----------------------------------------------------------------------
     def _residual(self, _snes, X, G):
@@ -140,11 +141,21 @@ class Equilibrium:
             return -2, res, ev
         return 0, res, ev
 
-    def _snes_test(self, snes, it, _norms):
+    def _snes_test(self, snes, it, norms):
         r = self._reason(it)
-        return {0: 0, 1: PETSc.SNES.ConvergedReason.CONVERGED_FNORM_ABS,
-                -1: PETSc.SNES.ConvergedReason.DIVERGED_FNORM_NAN,
-                -2: PETSc.SNES.ConvergedReason.DIVERGED_MAX_IT}[r]
+        reasons = PETSc.SNES.ConvergedReason
+        xnorm, ynorm, fnorm = norms
+        if (r == 0 and it > 0 and (xnorm, fnorm) == self._snes_norms
+                and ynorm < snes.getTolerances()[2] * xnorm):
+            # the step shrank below stol and x stayed where it was (|x| and |F| to the last
+            # bit): PETSc's own test stops here, as converged on the step; ours went on at
+            # the same x for the rest of the budget (a 1,000-sphere nonlocal step: 43
+            # Newton-Krylov iterations, a GMRES solve each), so it stops, as a failure
+            return (reasons.DIVERGED_TR_DELTA if snes.getType().startswith("newtontr")
+                    else reasons.DIVERGED_LINE_SEARCH)
+        self._snes_norms = (xnorm, fnorm) if it > 0 else None
+        return {0: 0, 1: reasons.CONVERGED_FNORM_ABS, -1: reasons.DIVERGED_FNORM_NAN,
+                -2: reasons.DIVERGED_MAX_IT}[r]
 
     def _tao_test(self, tao):
         r = self._reason(tao.getIterationNumber())

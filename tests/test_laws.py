@@ -156,3 +156,35 @@ def test_gradient_is_energy_derivative():
         em = s.energy()
         assert (ep - em) / (2 * h) == pytest.approx(g[k], abs=1e-7 * np.abs(g).max())
     s.X.setArray(X0)
+
+
+@pytest.mark.parametrize("method,reason", [("newtonls", "DIVERGED_LINE_SEARCH"),
+                                           ("newtontr", "DIVERGED_TR_DELTA")])
+def test_snes_stops_where_its_step_left_x_where_it_was(method, reason):
+    """Where the SNES step falls below stol and x stays put (|x| and |F| the same to the
+    last bit), our convergence test stops the solve as failed: PETSc's own test stops there,
+    as converged on the step, and ours went on at the same x to max_it (a 1,000-sphere
+    nonlocal step: 43 Newton-Krylov iterations).  A tiny step that moved x goes on."""
+    from petsc4py import PETSc
+
+    from gran_petsc.equilibrium import Equilibrium
+
+    opts = PETSc.Options()
+    for k in ("snes_type", "snes_linesearch_type"):   # the last test's method's defaults
+        opts.delValue(k)
+    bed, walls, mats = _cluster()
+    s = ParticleSystem(MPI.COMM_WORLD, bed, mats, walls, skin=2.0)
+    s.rebuild()
+    eq = Equilibrium(s, method=method)
+    eq.ftol = 1e-30                          # never balanced: the test decides by the step
+    eq.set_operators()
+    snes = eq.solver
+    snes.setSolution(s.X)
+    assert snes.getType() == method
+    stol = snes.getTolerances()[2]
+    assert eq._snes_test(snes, 0, (0.0, 0.0, 1.0)) == 0
+    assert eq._snes_test(snes, 1, (10.0, 1e-3, 1.0)) == 0
+    assert eq._snes_test(snes, 2, (10.0, 0.5 * stol * 10.0, 0.9)) == 0     # x moved
+    assert eq._snes_test(snes, 3, (10.0, 2.0 * stol * 10.0, 0.9)) == 0     # a real step
+    assert (eq._snes_test(snes, 4, (10.0, 0.5 * stol * 10.0, 0.9))
+            == getattr(PETSc.SNES.ConvergedReason, reason))
