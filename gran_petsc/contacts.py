@@ -55,13 +55,10 @@ class Contacts:
         self.weight = np.where(self.owned_a & self.owned_b, 1.0, 0.5)
         self.rsum = r_local[a] + r_local[b]
         n_walls = int(self.ww.max()) + 1 if len(self.ww) else 0
-        # find_wall_candidates groups the candidates by wall: slices, not index arrays (the
-        # gathers and scatters with index arrays were ~6 % of an evaluation at 40,000)
-        if np.all(self.ww[1:] >= self.ww[:-1]):
-            cut = np.searchsorted(self.ww, np.arange(n_walls + 1))
-            self._wall_sel = [slice(cut[w], cut[w + 1]) for w in range(n_walls)]
-        else:
-            self._wall_sel = [np.flatnonzero(self.ww == w) for w in range(n_walls)]
+        # neighbors.find_wall_candidates groups the candidates by wall: slices, not index
+        # arrays (the wall part was ~6 % of an evaluation at 40,000 with index arrays)
+        cut = np.searchsorted(self.ww, np.arange(n_walls + 1))
+        self._wall_sel = [slice(cut[w], cut[w + 1]) for w in range(n_walls)]
         # owned particle <- its contacts (pairs 0..m-1, walls m..): -1 for the a end and for
         # walls, +1 for the b end; one sparse product scatters forces (and |.| stiffnesses)
         m, k = len(a), len(p)

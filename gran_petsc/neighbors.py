@@ -26,7 +26,7 @@ class NeighborList:
     a: np.ndarray      # [m] local index, petsc(a) < petsc(b): the same pair on every rank
     b: np.ndarray      # [m]
     wp: np.ndarray     # [k] owned local index of a wall candidate
-    ww: np.ndarray     # [k] wall index
+    ww: np.ndarray     # [k] wall index, ascending (Contacts slices the candidates by wall)
     x_ref: np.ndarray  # [n_owned, 3] owned positions at build time
     margin: float
 
