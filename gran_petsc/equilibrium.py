@@ -520,6 +520,36 @@ class HoldWatch:
         return ""
 
 
+class BlockMass:
+    """Symmetric 3x3 masses per particle from [n, 6] (xx, yy, zz, xy, xz, yz): M v and
+    M^-1 f by cofactors, vectorized over the particles (the six entries kept as contiguous
+    rows: 1.3x faster products than the columns of [n, 6])."""
+
+    def __init__(self, B):
+        a, d, f, b, c, e = self.S = np.ascontiguousarray(B.T)
+        A, Bc, C = d * f - e * e, c * e - b * f, b * e - c * d
+        D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+        det = a * A + b * Bc + c * C
+        self.inv = np.stack([A, D, F, Bc, C, E])
+        self.inv /= det
+
+    @staticmethod
+    def _apply(S, v):
+        xx, yy, zz, xy, xz, yz = S
+        v0, v1, v2 = v[:, 0], v[:, 1], v[:, 2]
+        out = np.empty_like(v)
+        out[:, 0] = xx * v0 + xy * v1 + xz * v2
+        out[:, 1] = xy * v0 + yy * v1 + yz * v2
+        out[:, 2] = xz * v0 + yz * v1 + zz * v2
+        return out
+
+    def times(self, v):
+        return self._apply(self.S, v)
+
+    def solve(self, f):
+        return self._apply(self.inv, f)
+
+
 class Fire:
     """FIRE 2.0 (Guenole et al., Comput. Mater. Sci. 175 (2020) 109584) on the energy.
 
@@ -528,8 +558,13 @@ class Fire:
     preconditioned by diag K, so a soft region relaxes at the pace of a stiff one instead of
     the time step of the stiffest contact setting the pace for all (near jamming the
     stiffnesses span decades).  dt starts at 0.2 and is at most -gran_fire_dt_max, 1 (M^-1 K
-    has eigenvalues of order 1, at most 2).  "unit": unit masses, dt0 = 0.2/sqrt(k_max), at
-    most 10 dt0.  No particle moves more than 0.02 mean radii per iteration (only the fast
+    has eigenvalues of order 1, at most 2).  "block": each particle's mass is its 3x3 block
+    sum dP n n^T (plus a third of the force-weighted mean stiffness on its diagonal),
+    rebuilt every BLOCK_EVERY iterations: FIRE preconditioned by block-diag K, so a particle
+    held stiffly along some directions and softly along others moves fast along the soft
+    ones (M^-1 K still has eigenvalues of at most 2; 5,000-sphere study: 16 % fewer
+    iterations, 8 % less time; not the default).  "unit": unit masses, dt0 =
+    0.2/sqrt(k_max), at most 10 dt0.  No particle moves more than 0.02 mean radii per iteration (only the fast
     ones are shortened, or the whole step: -gran_fire_clip).  Every -gran_fire_restart
     iterations FIRE starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is
     re-solved every -gran_fire_nl_every iterations and held in between (the hold halves when
@@ -542,6 +577,9 @@ class Fire:
     """
 
     N_DELAY, F_INC, F_DEC, F_ALPHA = 5, 1.1, 0.5, 0.99
+    # block masses are rebuilt every BLOCK_EVERY iterations: a build costs about an
+    # iteration (1.8 ms at 5,000 spheres)
+    BLOCK_EVERY = 10
     rebuilds_itself = True   # the Verlet list, as it goes (the SNES/TAO solvers stall at its edge)
 
     def __init__(self, eq):
@@ -568,6 +606,10 @@ class Fire:
         pass
 
     def _masses(self, ev, kbar):
+        if self.mass == "block":
+            B = self.eq.system.contacts.particle_stiffness_blocks(ev.state)
+            B[:, :3] += kbar / 3.0   # the floor: a rattler weighs what an isotropic mean one does
+            return BlockMass(B)
         k = self.eq.system.contacts.particle_stiffness(ev.state)
         return np.maximum(k, kbar)[:, None]
 
@@ -575,7 +617,7 @@ class Fire:
         """(sum P dP, sum P) of this rank: the force-weighted mean stiffness, which (unlike a
         mean over contacts) is continuous as contacts open and close, so the masses do not
         jump with contacts at round-off overlap and the run is the same on any rank count."""
-        if self.mass != "stiffness":
+        if self.mass == "unit":
             return 0.0, 0.0
         c, s = self.eq.system.contacts, ev.state
         return (float(np.dot(c.weight * s.P, s.dP) + np.dot(s.Pw, s.dPw)),
@@ -591,7 +633,7 @@ class Fire:
         part = sysm.part
         dmax = 0.02 * sysm.r_mean
         ev = sysm.evaluate()
-        if self.mass == "stiffness":
+        if self.mass in ("stiffness", "block"):
             ksum, kcnt = part.sum_array(self._kbar_terms(ev))
             kbar = ksum / kcnt if kcnt > 0 else 1.0
             dt0, dt_max = 0.2, self.dt_max
@@ -644,15 +686,21 @@ class Fire:
                     # often converges fast after a restart (40,000 spheres, one step: 11,069
                     # iterations against 22,961; bench/README.md "FIRE restarted from rest")
                     v, dt, alpha, n_pos = self._at_rest(sysm.n_owned, dt0)
-                if self.mass == "stiffness":
+                if self.mass == "stiffness" or (self.mass == "block"
+                                                 and it % self.BLOCK_EVERY == 0):
                     m = self._masses(ev, kbar)
                 f = -ev.grad
-                a = f / m
                 x = sysm.X.getArray()            # owned rows, writable view
                 # one reduction for the three dot products (mixing in the mass metric), one for
                 # the two maxima
-                P, vv, aa, ksum, kcnt = part.sum_array([np.vdot(f, v), np.vdot(v * m, v),
-                                                        np.vdot(a * m, a), *self._kbar_terms(ev)])
+                if isinstance(m, BlockMass):
+                    a = m.solve(f)
+                    vmv, ama = np.vdot(m.times(v), v), np.vdot(f, a)
+                else:
+                    a = f / m
+                    vmv, ama = np.vdot(v * m, v), np.vdot(a * m, a)
+                P, vv, aa, ksum, kcnt = part.sum_array([np.vdot(f, v), vmv, ama,
+                                                        *self._kbar_terms(ev)])
                 if kcnt > 0:
                     kbar = ksum / kcnt   # one iteration late: no extra reduction
                 if P > 0:
@@ -749,6 +797,8 @@ class Lbfgs:
         self.eq = eq
         self.m = gopt.get_int("gran_lbfgs_m")
         self._fire = Fire(eq)
+        if self._fire.mass == "block":
+            self._fire.mass = "stiffness"   # H0 is diagonal: the blocks' traces
 
     def getSolution(self):
         return self.eq.system.X

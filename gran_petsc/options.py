@@ -73,7 +73,8 @@ GRAN_OPTIONS = {
                            "positions with the punch gap) or none (the punch pushes the top "
                            "layer, the bed follows by relaxing)"),
     "gran_fire_mass": ("stiffness", "FIRE masses: stiffness (each particle's contact "
-                       "stiffness: FIRE preconditioned by diag K) or unit"),
+                       "stiffness: FIRE preconditioned by diag K), block (each particle's "
+                       "3x3 block of K without the geometric term: block-diag K) or unit"),
     "gran_fire_restart": ("5000", "FIRE starts again from rest (v = 0, dt and alpha reset) "
                           "every this many iterations; 0: never"),
     "gran_fire_clip": ("particle", "FIRE: a step that would move a particle more than 0.02 "
@@ -157,7 +158,7 @@ CHECKS = {
     "gran_lbfgs_z": ("real", *NONNEG), "gran_lbfgs_skin": ("real", *POSITIVE),
     "gran_lbfgs_max_it": ("int", 1, False), "gran_fire_nl_every_compacted": ("int", *NONNEG),
     "gran_fallback_nonlocal": ("hertz-first", "coupled", "frozen", "outer"),
-    "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "unit"),
+    "gran_jam_fire_max_it": ("int", 1, False), "gran_fire_mass": ("stiffness", "block", "unit"),
     "gran_fire_restart": ("int", *NONNEG), "gran_fire_nl_every": ("int", 1, False),
     "gran_fire_dt_max": ("real", *POSITIVE), "gran_fire_clip": ("particle", "global"),
     "gran_fire_alpha0": ("real", *POSITIVE),

@@ -228,3 +228,24 @@ def test_verlet_skin_changes_the_cost_not_the_equilibrium(tmp_path):
         assert float(a["p_top"]) == pytest.approx(float(b["p_top"]), rel=1e-9)
     assert np.allclose(x_a, x_b, rtol=0, atol=1e-12)
     assert 0 < reb_b < 0.7 * reb_a
+
+
+@pytest.mark.mpi
+@pytest.mark.xdist_group("test_die")   # shares the module fixture's run
+def test_fire_block_masses_reach_the_same_equilibrium_on_any_rank_count(runs, tmp_path):
+    """-gran_fire_mass block changes FIRE's path, not the equilibrium where it is unique
+    (this compacted bed): FIRE alone, with block masses, at np 1 and np 2, lands on the
+    default run's pressures; and the two rank counts take the same iterations."""
+    opts = ("-gran_method", "fire", "-gran_fire_mass", "block", "-gran_fallback", "none",
+            "-gran_step_start", "method")
+    rows = {}
+    for np_ in (1, 2):
+        (tmp_path / str(np_)).mkdir()
+        out, _ = run_scene(tmp_path / str(np_), SCENE, np_=np_, extra=opts, timeout=600)
+        rows[np_] = read_summary(out)
+    ref = read_summary(runs[1])
+    assert [r["newton_its"] for r in rows[1]] == [r["newton_its"] for r in rows[2]]
+    for a, b, c in zip(ref, rows[1], rows[2]):
+        for key in ("p_top", "p_bottom", "p_wall"):
+            assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-6)
+            assert float(c[key]) == pytest.approx(float(b[key]), rel=1e-9)

@@ -188,3 +188,32 @@ def test_snes_stops_where_its_step_left_x_where_it_was(method, reason):
     assert eq._snes_test(snes, 3, (10.0, 2.0 * stol * 10.0, 0.9)) == 0     # a real step
     assert (eq._snes_test(snes, 4, (10.0, 0.5 * stol * 10.0, 0.9))
             == getattr(PETSc.SNES.ConvergedReason, reason))
+
+
+def test_fire_block_masses_are_the_particles_normal_stiffness_blocks():
+    """-gran_fire_mass block: each particle's mass is its sum of dP n n^T over its contacts
+    (the diagonal block of K without the geometric term), whose trace is the stiffness
+    mass; BlockMass applies M and M^-1 by cofactors."""
+    from gran_petsc.equilibrium import BlockMass
+
+    bed, walls, mats = _cluster()
+    s = ParticleSystem(MPI.COMM_WORLD, bed, mats, walls, skin=2.0)
+    s.rebuild()
+    st, c = s.evaluate().state, s.contacts
+    assert (st.P > 0).sum() >= 5 and (st.Pw > 0).sum() >= 2
+    want = np.zeros((bed.n, 3, 3))
+    for i, j, dP, n in zip(c.a, c.b, st.dP, st.n):
+        want[i] += dP * np.outer(n, n)
+        want[j] += dP * np.outer(n, n)
+    for i, dP, n in zip(c.wp, st.dPw, st.nw):
+        want[i] += dP * np.outer(n, n)
+    B = c.particle_stiffness_blocks(st)
+    full = B[:, [[0, 3, 4], [3, 1, 5], [4, 5, 2]]]
+    assert np.allclose(full, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+    assert np.allclose(B[:, :3].sum(axis=1), c.particle_stiffness(st), rtol=1e-12)
+    B[:, :3] += 0.1 * np.abs(B).max()          # the floor: every block positive definite
+    m = BlockMass(B)
+    v = np.random.default_rng(1).normal(size=(bed.n, 3))
+    M = B[:, [[0, 3, 4], [3, 1, 5], [4, 5, 2]]]
+    assert np.allclose(m.times(v), np.einsum("nij,nj->ni", M, v), rtol=1e-12)
+    assert np.allclose(m.solve(m.times(v)), v, rtol=1e-9, atol=1e-12)
