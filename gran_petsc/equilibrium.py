@@ -564,9 +564,10 @@ class Fire:
     held stiffly along some directions and softly along others moves fast along the soft
     ones (M^-1 K still has eigenvalues of at most 2; 5,000-sphere study: 16 % fewer
     iterations, 8 % less time; not the default).  "unit": unit masses, dt0 =
-    0.2/sqrt(k_max), at most 10 dt0.  No particle moves more than 0.02 mean radii per iteration (only the fast
-    ones are shortened, or the whole step: -gran_fire_clip).  Every -gran_fire_restart
-    iterations FIRE starts again from rest.  Nonlocal, on the coupled forces: gamma_NL is
+    0.2/sqrt(k_max), at most 10 dt0.  No particle moves more than 0.02 mean radii per
+    iteration (only the fast ones are shortened, or the whole step: -gran_fire_clip).
+    Every -gran_fire_restart iterations FIRE starts again from rest.  Nonlocal, on the
+    coupled forces: gamma_NL is
     re-solved every -gran_fire_nl_every iterations and held in between (the hold halves when
     the coupled residual grows: HoldWatch; the next solve starts at it,
     -gran_fire_nl_hold_start), or swept once per iteration in between (-gran_fire_nl_held
