@@ -118,12 +118,12 @@ class Contacts:
     def particle_stiffness_blocks(self, s: ContactState) -> np.ndarray:
         """Each owned particle's diagonal block of K without the geometric term, sum of
         dP n n^T over its contacts, as [n_owned, 6]: xx, yy, zz, xy, xz, yz."""
-        n = np.concatenate([s.n, s.nw])
-        dP = np.concatenate([s.dP, s.dPw])
-        nn = np.empty((len(n), 6))
-        for j, (u, w) in enumerate(((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))):
-            np.multiply(n[:, u], n[:, w], out=nn[:, j])
-        nn *= dP[:, None]
+        m = len(s.dP)
+        nn = np.empty((m + len(s.dPw), 6))   # pairs, then walls: filled in place
+        for rows, n, dP in ((nn[:m], s.n, s.dP), (nn[m:], s.nw, s.dPw)):
+            for j, (u, w) in enumerate(((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))):
+                np.multiply(n[:, u], n[:, w], out=rows[:, j])
+            rows *= dP[:, None]
         return np.asarray(self._scatter_abs @ nn)
 
     def contact_counts(self, s: ContactState) -> np.ndarray:

@@ -523,7 +523,7 @@ class HoldWatch:
 class BlockMass:
     """Symmetric 3x3 masses per particle from [n, 6] (xx, yy, zz, xy, xz, yz): M v and
     M^-1 f by cofactors, vectorized over the particles (the six entries kept as contiguous
-    rows: 1.3x faster products than the columns of [n, 6])."""
+    rows)."""
 
     def __init__(self, B):
         a, d, f, b, c, e = self.S = np.ascontiguousarray(B.T)
@@ -578,8 +578,8 @@ class Fire:
     """
 
     N_DELAY, F_INC, F_DEC, F_ALPHA = 5, 1.1, 0.5, 0.99
-    # block masses are rebuilt every BLOCK_EVERY iterations: a build costs about an
-    # iteration (1.8 ms at 5,000 spheres)
+    # block masses are rebuilt every BLOCK_EVERY iterations: a build costs half a contact
+    # evaluation (1.1 against 2.0 ms at 5,000 spheres; bench/fire_block_cost.py)
     BLOCK_EVERY = 10
     rebuilds_itself = True   # the Verlet list, as it goes (the SNES/TAO solvers stall at its edge)
 
@@ -611,6 +611,10 @@ class Fire:
             B = self.eq.system.contacts.particle_stiffness_blocks(ev.state)
             B[:, :3] += kbar / 3.0   # the floor: a rattler weighs what an isotropic mean one does
             return BlockMass(B)
+        return self.stiffness_masses(ev, kbar)
+
+    def stiffness_masses(self, ev, kbar):
+        """[n_owned, 1]: each particle's contact stiffness, at least kbar."""
         k = self.eq.system.contacts.particle_stiffness(ev.state)
         return np.maximum(k, kbar)[:, None]
 
@@ -798,8 +802,6 @@ class Lbfgs:
         self.eq = eq
         self.m = gopt.get_int("gran_lbfgs_m")
         self._fire = Fire(eq)
-        if self._fire.mass == "block":
-            self._fire.mass = "stiffness"   # H0 is diagonal: the blocks' traces
 
     def getSolution(self):
         return self.eq.system.X
@@ -810,7 +812,8 @@ class Lbfgs:
     def _masses(self, ev):
         ksum, kcnt = self.eq.system.part.sum_array(self._fire._kbar_terms(ev))
         kbar = ksum / kcnt if kcnt > 0 else 1.0
-        return np.repeat(self._fire._masses(ev, kbar), 3, axis=1)
+        # H0 is diagonal: the stiffness masses whatever FIRE's (a block's trace)
+        return np.repeat(self._fire.stiffness_masses(ev, kbar), 3, axis=1)
 
     def solve(self):
         eq, sysm = self.eq, self.eq.system
