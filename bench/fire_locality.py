@@ -34,6 +34,7 @@ sys.path.insert(0, str(HERE))
 import common  # noqa: E402
 from gran_petsc.equilibrium import Equilibrium  # noqa: E402
 from gran_petsc.parallel import log  # noqa: E402
+from gran_petsc.rows import norms  # noqa: E402
 
 
 def main():
@@ -60,8 +61,9 @@ def main():
         if it % args.every == 0 or out[0] != 0:
             ev = out[2]
             x = system.x_owned()
-            g = np.linalg.norm(ev.grad, axis=1) / ev.f_mean if ev.f_mean > 0 else ev.grad[:, 0]
-            d = np.linalg.norm(x - last["x"], axis=1) / r
+            # no contact force at all: nothing counts as out of balance (as the residual)
+            g = norms(ev.grad) / ev.f_mean if ev.f_mean > 0 else np.zeros(len(x))
+            d = norms(x - last["x"]) / r
             last["x"] = x.copy()
             counts = part.sum_array([len(g), *((g > t).sum() for t in (1e-2, 1e-4, args.ftol)),
                                      *((d > t).sum() for t in (1e-3, 1e-2))])
