@@ -376,6 +376,19 @@ def written_state(out, rho, die_radius):
     return bed, height_for(r, die_radius, rho_k), rho_k
 
 
+def add_state_arguments(ap):
+    """--run (a paper-study tag directory), --load (a kept state) and --rho: the state
+    system_from_arguments builds, as bench/jamming_diag.py's."""
+    ap.add_argument("--run", type=Path, required=True, help="paper-study tag directory")
+    ap.add_argument("--load", type=Path, required=True)
+    ap.add_argument("--rho", type=float, required=True)
+
+
+def system_from_arguments(args, comm):
+    """system_at_rho for add_state_arguments' --run, --load, --rho."""
+    return system_at_rho(args.run / "scene.toml", args.load, args.rho, comm)
+
+
 def system_at_rho(scene_path, src, rho, comm):
     """(die, system): a paper-study scene's bed at the positions of src compressed
     affinely in z to rho, as a load step's predictor does.  src: a jamming_diag --save file

@@ -82,13 +82,10 @@ def best_ms(fn, repeat):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--run", type=Path, required=True, help="paper-study tag directory")
-    ap.add_argument("--load", type=Path, required=True)
-    ap.add_argument("--rho", type=float, required=True)
+    common.add_state_arguments(ap)
     ap.add_argument("--repeat", type=int, default=30)
     args = ap.parse_args(common.split_petsc_argv(sys.argv[1:])[1])
-    _, system = common.system_at_rho(args.run / "scene.toml", args.load, args.rho,
-                                     MPI.COMM_WORLD)
+    _, system = common.system_from_arguments(args, MPI.COMM_WORLD)
     c = system.contacts
     x = system.halo.gather(system.X)
     n_owned = system.n_owned
@@ -98,27 +95,23 @@ def main():
         system.X.getArray()[0] += 1e-15   # a new x: no cache hit
         system.evaluate()
 
-    def numpy_pairs():   # the package's pair part, for the check
-        dx = x[c.a] - x[c.b]
-        d = np.linalg.norm(dx, axis=1)
-        P, _ = c.law(c.nH, c.rsum - d)
-        return np.asarray(c._scatter[:, :m] @ (P[:, None] * dx / d[:, None]))
-
     grad = np.zeros((n_owned, 3))
 
     def compiled_pairs():
         grad[:] = 0.0
         return pair_pass(x, c.a, c.b, c.rsum, c.nH, c.weight, n_owned, grad)
 
-    ref = numpy_pairs()
+    state = c.evaluate(x, system.walls)
+    state.Pw[:] = 0.0   # the package's gradient of the pairs alone, for the check
+    ref = c.gradient(state)
     compiled_pairs()
     err = float(np.abs(grad - ref).max() / np.abs(ref).max())
     rows = [("the package's evaluation at a new x", best_ms(evaluate, args.repeat)),
             ("the same pairs, one Numba loop", best_ms(compiled_pairs, args.repeat))]
     print(f"{len(x)} local particles, {m} candidate pairs, "
-          f"{int((c.rsum - np.linalg.norm(x[c.a] - x[c.b], axis=1) > 0).sum())} touching, "
+          f"{int((state.P > 0).sum())} touching, "
           f"{len(c.wp)} wall candidates; "
-          f"Numba {numba.__version__}; the loop's gradient against numpy: {err:.1e} relative")
+          f"Numba {numba.__version__}; the loop's gradient against the package's: {err:.1e} relative")
     for name, v in rows:
         print(f"  {name:40s} {v:7.2f} ms")
 

@@ -40,13 +40,10 @@ def ms(fn, repeat):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--run", type=Path, required=True, help="paper-study tag directory")
-    ap.add_argument("--load", type=Path, required=True)
-    ap.add_argument("--rho", type=float, required=True)
+    common.add_state_arguments(ap)
     ap.add_argument("--repeat", type=int, default=50)
     args = ap.parse_args(common.split_petsc_argv(sys.argv[1:])[1])
-    _, system = common.system_at_rho(args.run / "scene.toml", args.load, args.rho,
-                                     MPI.COMM_WORLD)
+    _, system = common.system_from_arguments(args, MPI.COMM_WORLD)
     fire = Fire(Equilibrium(system, method="fire"))
     ev = system.evaluate()
     f = -ev.grad

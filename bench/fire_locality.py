@@ -39,16 +39,14 @@ from gran_petsc.rows import norms  # noqa: E402
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--run", type=Path, required=True, help="paper-study tag directory")
-    ap.add_argument("--load", type=Path, required=True)
-    ap.add_argument("--rho", type=float, required=True)
+    common.add_state_arguments(ap)
     ap.add_argument("--ftol", type=float, default=1e-6)
     ap.add_argument("--max-it", type=int, default=80000)
     ap.add_argument("--every", type=int, default=500)
     ap.add_argument("--csv", type=Path, required=True)
     args = ap.parse_args(common.split_petsc_argv(sys.argv[1:])[1])
     comm = MPI.COMM_WORLD
-    die, system = common.system_at_rho(args.run / "scene.toml", args.load, args.rho, comm)
+    die, system = common.system_from_arguments(args, comm)
     part = system.part
     eq = Equilibrium(system, method="fire")
     eq.ftol, eq.max_it = args.ftol, args.max_it

@@ -41,9 +41,7 @@ COLS = ["top1", "top2", "top3", "top4", "top5", "top20", "top100",
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--run", type=Path, required=True, help="paper-study tag directory")
-    ap.add_argument("--load", type=Path, required=True)
-    ap.add_argument("--rho", type=float, required=True)
+    common.add_state_arguments(ap)
     ap.add_argument("--method", default="fire")
     ap.add_argument("--skin", type=float, default=0.2, help="in mean radii")
     ap.add_argument("--ftol", type=float, default=1e-3)
@@ -51,7 +49,7 @@ def main():
     ap.add_argument("--csv", type=Path, required=True)
     args = ap.parse_args(common.split_petsc_argv(sys.argv[1:])[1])
     comm = MPI.COMM_WORLD
-    _, system = common.system_at_rho(args.run / "scene.toml", args.load, args.rho, comm)
+    _, system = common.system_from_arguments(args, comm)
     system.margin = args.skin * system.r_mean
     system.rebuild()
     rows = []
