@@ -9,8 +9,9 @@ calls, np 1): the package's evaluation at a new x (ParticleSystem.evaluate: gath
 geometry, Hertz law, scatter of the forces, the sums and the list's drift; pairs and walls), and
 a Numba loop over the same pairs (not the wall candidates, ~3 % of the rows) computing the pair
 gradient, force sum, contact count and energy in one pass (no n, d, P, dP arrays kept: what
-FIRE's iterations need).  The loop's gradient is checked against the package's pair part.  The brief keeps the package's hot paths in numpy/scipy: this only
-measures what that rule costs.
+FIRE's iterations need).  The loop's gradient is checked against the package's pair part.
+The brief keeps the package's hot paths in numpy/scipy: this only measures what that rule
+costs.
 """
 
 from __future__ import annotations
@@ -111,7 +112,8 @@ def main():
     print(f"{len(x)} local particles, {m} candidate pairs, "
           f"{int((state.P > 0).sum())} touching, "
           f"{len(c.wp)} wall candidates; "
-          f"Numba {numba.__version__}; the loop's gradient against the package's: {err:.1e} relative")
+          f"Numba {numba.__version__}; the loop's gradient against the package's: "
+          f"{err:.1e} relative")
     for name, v in rows:
         print(f"  {name:40s} {v:7.2f} ms")
 
