@@ -6,6 +6,8 @@
 #   The beds: bench/work/peers/beds/{jammed40k,study40k_step100}.csv (x,y,z,r at %.17g, from
 #   bench/results/paper_study/jammed/jammed_40000_nu0.35.h5 and the run folder's
 #   steps/step_000100.h5).  CSVs go to bench/results/peers/.  Peers capped at 600 s a step.
+#   RUN_LABEL=rows_1222 takes step 100 from that label's run folder instead (its own bed file
+#   and tag, ..._rows_1222).
 set -uo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 cd "$here/../.."
@@ -13,8 +15,9 @@ codes=${1:-"gran-petsc lammps liggghts lammps-fire"}; states=${2:-"step100 jamme
 export OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 OMPI_MCA_rmaps_base_oversubscribe=1
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 py=.venv/bin/python; B=-2.7755575615628914e-17   # the die bottom of the study's scene
+label=${RUN_LABEL:-rerun_1222}; sfx=""; [ "$label" = rerun_1222 ] || sfx="_$label"
 # the beds, where missing (the step-100 state needs the rerun's run folder under bench/work)
-STATES="$states" $py - <<'PY' || exit 1
+STATES="$states" LABEL="$label" SFX="$sfx" $py - <<'PY' || exit 1
 import os
 import sys
 from pathlib import Path
@@ -23,10 +26,12 @@ import numpy as np
 beds = Path("bench/work/peers/beds"); beds.mkdir(parents=True, exist_ok=True)
 with h5py.File("bench/results/paper_study/jammed/jammed_40000_nu0.35.h5") as f:
     x0, r = f["bed/x"][...], f["bed/r"][...]
-run = Path("bench/work/paper_study/n40000_hertz_nu0.35_from_jammed_40000_nu0.35_rerun_1222/run")
+run = Path("bench/work/paper_study/n40000_hertz_nu0.35_from_jammed_40000_nu0.35_"
+           f"{os.environ['LABEL']}/run")
 wanted = os.environ["STATES"].split()
 for state, name, src in (("jammed", "jammed40k", None),
-                         ("step100", "study40k_step100", run / "steps/step_000100.h5")):
+                         ("step100", "study40k_step100" + os.environ["SFX"],
+                          run / "steps/step_000100.h5")):
     out = beds / f"{name}.csv"
     if state not in wanted or out.exists():
         continue
@@ -36,8 +41,8 @@ for state, name, src in (("jammed", "jammed40k", None),
         with h5py.File(src) as f:
             x = f["particles/x"][...]
     else:
-        sys.exit(f"bench40k.sh: {src} is missing (bench/paper_study.py with --label rerun_1222 "
-                 "makes it)")
+        sys.exit(f"bench40k.sh: {src} is missing (bench/paper_study.py with --label "
+                 f"{os.environ['LABEL']} makes it)")
     np.savetxt(out, np.column_stack([x, r]), delimiter=",", header="x,y,z,r", comments="",
                fmt="%.17g")
 PY
@@ -58,7 +63,7 @@ one() {  # bed height final_density tag
 }
 for st in $states; do
   case $st in
-    step100) one bench/work/peers/beds/study40k_step100.csv 4.490234236269509 0.9308221240866054 _study40k_step100 ;;
+    step100) one bench/work/peers/beds/study40k_step100$sfx.csv 4.490234236269509 0.9308221240866054 _study40k_step100$sfx ;;
     jammed) one bench/work/peers/beds/jammed40k.csv 6.513484487826454 0.6425809744474612 _jammed40k ;;
     *) echo "bench40k.sh: unknown state '$st' (step100, jammed)"; exit 2 ;;
   esac

@@ -585,8 +585,10 @@ def gran_petsc(args):
     tag = f"gran-petsc_n{n}_np{args.np}{args.tag}"
     WORK.mkdir(parents=True, exist_ok=True)
     scene = WORK / f"{tag}.toml"
+    # the beds are equilibria of compactions: near rho = 1 a pair overlaps by half a radius
+    # (the 40,000 study's step 100, rows_1222: 0.51), so the unit-mistake guard sits above that
     scene.write_text(f"""[material]\nE = {args.E}\nnu = {args.nu}\n[particles]
-file = "{Path(args.bed).resolve()}"\nmax_overlap = 0.5\n[die]\nradius = {args.die_radius}
+file = "{Path(args.bed).resolve()}"\nmax_overlap = 0.75\n[die]\nradius = {args.die_radius}
 bottom = {args.bottom}\nheight = {args.height!r}\nfinal_density = {args.final_density}
 [load]\nsteps = {args.steps}\n""")
     out = WORK / tag
