@@ -376,6 +376,22 @@ def written_state(out, rho, die_radius):
     return bed, height_for(r, die_radius, rho_k), rho_k
 
 
+def call_ms(fn, repeat, best=False):
+    """Milliseconds per call of fn after one warm-up call: the mean of repeat calls, or with
+    best=True the fastest of them."""
+    import time
+
+    fn()
+    times = []
+    t = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+        now = time.perf_counter()
+        times.append(now - t)
+        t = now
+    return 1e3 * (min(times) if best else sum(times) / repeat)
+
+
 def add_state_arguments(ap):
     """--run (a paper-study tag directory), --load (a kept state) and --rho: the state
     system_from_arguments builds, as bench/jamming_diag.py's."""

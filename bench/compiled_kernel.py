@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import petsc4py
@@ -71,16 +70,6 @@ def pair_pass(x, a, b, rsum, nH, w, n_owned, grad):
     return fsum, cnt, U
 
 
-def best_ms(fn, repeat):
-    fn()
-    best = np.inf
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return 1e3 * best
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     common.add_state_arguments(ap)
@@ -107,8 +96,11 @@ def main():
     ref = c.gradient(state)
     compiled_pairs()
     err = float(np.abs(grad - ref).max() / np.abs(ref).max())
-    rows = [("the package's evaluation at a new x", best_ms(evaluate, args.repeat)),
-            ("the same pairs, one Numba loop", best_ms(compiled_pairs, args.repeat))]
+    def best(fn):
+        return common.call_ms(fn, args.repeat, best=True)
+
+    rows = [("the package's evaluation at a new x", best(evaluate)),
+            ("the same pairs, one Numba loop", best(compiled_pairs))]
     print(f"{len(x)} local particles, {m} candidate pairs, "
           f"{int((state.P > 0).sum())} touching, "
           f"{len(c.wp)} wall candidates; "

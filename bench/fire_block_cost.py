@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import petsc4py
@@ -28,14 +27,6 @@ sys.path.insert(0, str(HERE))
 
 import common  # noqa: E402
 from gran_petsc.equilibrium import BlockMass, Equilibrium, Fire  # noqa: E402
-
-
-def ms(fn, repeat):
-    fn()
-    t = time.perf_counter()
-    for _ in range(repeat):
-        fn()
-    return 1e3 * (time.perf_counter() - t) / repeat
 
 
 def main():
@@ -68,6 +59,7 @@ def main():
         a = bm.solve(f)
         return np.vdot(bm.times(v), v), np.vdot(f, a)
 
+    ms = common.call_ms   # mean of --repeat calls
     rows = [("contact evaluation", ms(evaluate, args.repeat)),
             ("stiffness masses", ms(lambda: fire.stiffness_masses(ev, kbar), args.repeat)),
             ("stiffness masses: use", ms(use_scalar, args.repeat)),
