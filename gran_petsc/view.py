@@ -36,7 +36,9 @@ def pvbatch_command(script, args=(), pvbatch=None, xvfb=None) -> list[str]:
     """Command line running a ParaView Python script headless."""
     if pvbatch is None:
         pvbatch, xvfb = find_paraview()
-    cmd = [pvbatch, str(script), *map(str, args)]
+    # --no-mpi: pvbatch would otherwise start an Open MPI singleton (its own orted) for a
+    # one-process render, one more thing that can fail on a loaded machine
+    cmd = [pvbatch, "--no-mpi", str(script), *map(str, args)]
     if xvfb:
         # -a searches a free display from -n on; a random start avoids racing other
         # xvfb-run -a calls (which all start at :99) for the same display
@@ -44,16 +46,23 @@ def pvbatch_command(script, args=(), pvbatch=None, xvfb=None) -> list[str]:
     return cmd
 
 
+def _crashed(returncode) -> bool:
+    """Killed by a signal: negative from subprocess, or 128 + signal through xvfb-run's shell."""
+    return returncode < 0 or returncode > 128
+
+
 def run_pvbatch(script, args=(), timeout=600, retries=2) -> subprocess.CompletedProcess:
     """Run a ParaView Python script headless; retried when the X server went away under it
-    (xvfb-run -a can race another Xvfb starting at the same moment)."""
+    (xvfb-run -a can race another Xvfb starting at the same moment) or pvbatch died of a
+    signal (a CI run's render once aborted, SIGABRT, where every rerun passed)."""
     env = dict(os.environ)
     env.pop("PYTHONPATH", None)        # pvbatch has its own Python; do not mix in the venv's
     for attempt in range(retries + 1):
         cmd = pvbatch_command(script, args)
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
         out = p.stdout + p.stderr
-        if p.returncode == 0 or not ("bad X server connection" in out
+        if p.returncode == 0 or not (_crashed(p.returncode)
+                                     or "bad X server connection" in out
                                      or "Xvfb failed to start" in out
                                      or "Cannot open display" in out):
             return p
@@ -124,7 +133,10 @@ def view(result_dir, png, step=None, threshold=2.5, size="1200x900", index=None,
     p = run_pvbatch(FIG8, args)
     lines = [ln for ln in (p.stdout + "\n" + p.stderr).splitlines() if ln.startswith("fig8:")]
     if p.returncode != 0:
-        msg = lines[-1] if lines else (p.stderr.strip().splitlines() or ["(no output)"])[-1]
+        # our script's own message, else the last lines of ParaView's (a bare "Aborted"
+        # alone says nothing of why)
+        msg = (lines[-1] if lines
+               else " | ".join(p.stderr.strip().splitlines()[-4:]) or "(no output)")
         raise UserError(f"view: ParaView failed (exit {p.returncode}): {msg}")
     if not png.exists() or png.stat().st_size == 0:
         raise UserError(f"view: ParaView wrote no image {png}")

@@ -276,3 +276,49 @@ def test_view_errors(result, tmp_path, monkeypatch):
     with pytest.raises(UserError, match="ParaView not installed: apt-get install paraview "
                                         "python3-paraview xvfb xauth"):
         view_mod.view(result, tmp_path / "x.png")
+
+
+def test_pvbatch_retried_after_crash(tmp_path, monkeypatch):
+    """A render killed by a signal (CI saw one SIGABRT) is run again; one that keeps dying
+    reports ParaView's last lines, not a bare 'Aborted'."""
+    import subprocess
+
+    from gran_petsc import view as view_mod
+
+    calls = []
+
+    def fake_run(cmd, **kw):
+        calls.append(cmd)
+        rc = 0 if len(calls) == budget else 134
+        return subprocess.CompletedProcess(cmd, rc, "", "terminate called: X\nAborted\n")
+
+    monkeypatch.setattr(view_mod, "pvbatch_command", lambda script, args: ["pvbatch", script])
+    monkeypatch.setattr(view_mod.subprocess, "run", fake_run)
+    budget = 2
+    assert view_mod.run_pvbatch("s.py").returncode == 0 and len(calls) == 2
+    calls.clear()
+    budget = 99
+    p = view_mod.run_pvbatch("s.py", retries=2)
+    assert p.returncode == 134 and len(calls) == 3
+
+
+@pytest.mark.xdist_group("test_xdmf")   # shares the module fixture's run
+def test_view_reports_paraview_crash(result, tmp_path, monkeypatch):
+    import subprocess
+
+    from gran_petsc import view as view_mod
+    from gran_petsc.errors import UserError
+
+    crashed = subprocess.CompletedProcess([], 134, "", "Loguru caught a signal: SIGABRT\nAborted\n")
+    monkeypatch.setattr(view_mod, "find_paraview", lambda: ("pvbatch", None))
+    monkeypatch.setattr(view_mod, "run_pvbatch", lambda script, args: crashed)
+    with pytest.raises(UserError, match=r"exit 134\): Loguru caught a signal: SIGABRT \| Aborted"):
+        view_mod.view(result, tmp_path / "x.png", step=3)
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_pvbatch_without_mpi():
+    from gran_petsc.view import pvbatch_command
+
+    cmd = pvbatch_command("fig8.py", ["a"], pvbatch="/usr/bin/pvbatch", xvfb=None)
+    assert cmd == ["/usr/bin/pvbatch", "--no-mpi", "fig8.py", "a"]
