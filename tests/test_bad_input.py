@@ -98,6 +98,23 @@ def test_launcher_help_and_bad_arguments():
         assert p.returncode == 2 and len(lines) == 1 and message in lines[0], p.stderr
 
 
+def test_launcher_bad_scene_is_one_line(tmp_path):
+    """A scene error through ./run (2 ranks under mpirun) is our one line and exit 2, not
+    followed by mpirun's job-aborted banner; nothing is written."""
+    import subprocess
+
+    from conftest import ENV, ROOT
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[die]\nradius = -1\n")
+    p = subprocess.run([str(ROOT / "run"), str(bad), "--out", str(tmp_path / "out")],
+                       capture_output=True, text=True, timeout=300, env=ENV)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2, p.stderr
+    assert lines == [f"gran-petsc: error: {bad}: missing [material] (E, nu) or [[species]]"], \
+        p.stderr
+    assert not (tmp_path / "out").exists()
+
+
 def test_unknown_command_line_option_and_help():
     p = gran("run", "--bogus", check=False)
     assert p.returncode == 2 and "Traceback" not in p.stderr
