@@ -288,3 +288,20 @@ def _paper_study():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def test_launcher_says_when_a_rank_is_killed(tmp_path):
+    """./run runs mpirun -q (a user error is one line): a rank killed by a signal (here
+    SIGKILL by the testing hook, as the out-of-memory killer would) is still reported, with
+    the --resume command, and the exit status is the rank's."""
+    from conftest import ROOT
+
+    scene = tmp_path / "s.toml"
+    scene.write_text(JAM_SCENE)
+    out = tmp_path / "out"
+    p = subprocess.run([str(ROOT / "run"), str(scene), "--out", str(out)], capture_output=True,
+                       text=True, timeout=300, env=dict(ENV, GRAN_PETSC_KILL_JAM="3"))
+    assert p.returncode == 128 + signal.SIGKILL, p.stderr
+    assert (f"run: a rank died of signal 9 (KILL); the steps completed before it are in {out} "
+            f"('./run {scene} --out {out} --resume' goes on)") in p.stderr
+    assert (out / "jamming.h5").exists()
