@@ -13,7 +13,7 @@ import numpy as np
 from scipy import sparse
 
 from gran_petsc.laws import contact_radius, hertz_constant
-from gran_petsc.rows import norms
+from gran_petsc.rows import norms, spread
 
 
 @dataclass
@@ -79,7 +79,7 @@ class Contacts:
         dx = np.take(x, self.a, axis=0)
         dx -= np.take(x, self.b, axis=0)
         d = norms(dx)
-        n = np.divide(dx, d[:, None], out=dx)
+        n = np.divide(dx, spread(d), out=dx)
         gamma = self.rsum - d
         k = len(self.wp)
         nw, gw, cw, aw = np.empty((k, 3)), np.empty(k), np.empty(k), np.empty((k, 3))
@@ -106,8 +106,8 @@ class Contacts:
         """Energy gradient (= minus net contact force) on owned particles [n_owned, 3]."""
         m = len(s.P)
         f = np.empty((m + len(s.Pw), 3))   # filled in place: a concatenation copied m x 3
-        np.multiply(s.P[:, None], s.n, out=f[:m])
-        np.multiply(s.Pw[:, None], s.nw, out=f[m:])
+        np.multiply(spread(s.P), s.n, out=f[:m])
+        np.multiply(spread(s.Pw), s.nw, out=f[m:])
         return np.asarray(self._scatter @ f)
 
     def particle_stiffness(self, s: ContactState) -> np.ndarray:

@@ -28,7 +28,7 @@ from petsc4py import PETSc
 
 from gran_petsc import options as gopt
 from gran_petsc.parallel import log
-from gran_petsc.rows import norms
+from gran_petsc.rows import norms, spread
 
 METHODS = {
     "newtontr": ("snes", {"snes_type": "newtontr", "ksp_type": "cg", "pc_type": "jacobi"}),
@@ -616,9 +616,10 @@ class Fire:
         return self.stiffness_masses(ev, kbar)
 
     def stiffness_masses(self, ev, kbar):
-        """[n_owned, 1]: each particle's contact stiffness, at least kbar."""
+        """[n_owned, 3]: each particle's contact stiffness, at least kbar, in its three
+        columns (rows.spread: the products with [n, 3] arrays are contiguous)."""
         k = self.eq.system.contacts.particle_stiffness(ev.state)
-        return np.maximum(k, kbar)[:, None]
+        return spread(np.maximum(k, kbar))
 
     def _kbar_terms(self, ev):
         """(sum P dP, sum P) of this rank: the force-weighted mean stiffness, which (unlike a
@@ -815,7 +816,7 @@ class Lbfgs:
         ksum, kcnt = self.eq.system.part.sum_array(self._fire._kbar_terms(ev))
         kbar = ksum / kcnt if kcnt > 0 else 1.0
         # H0 is diagonal: the stiffness masses whatever FIRE's (a block's trace)
-        return np.repeat(self._fire.stiffness_masses(ev, kbar), 3, axis=1)
+        return self._fire.stiffness_masses(ev, kbar)
 
     def solve(self):
         eq, sysm = self.eq, self.eq.system

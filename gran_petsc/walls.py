@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from gran_petsc.errors import UserError
-from gran_petsc.rows import norms
+from gran_petsc.rows import norms, spread
 
 
 def _unit(v, what):
@@ -74,7 +74,7 @@ class Cylinder:
         vp, rp = self._radial(x)
         rp = np.maximum(rp, 1e-300)
         gamma = r - (self.radius - rp)
-        normal = -vp / rp[:, None]
+        normal = -vp / spread(rp)
         return gamma, normal, 1.0 / rp
 
     def moved(self, offset):
