@@ -214,7 +214,12 @@ class NonlocalModel:
             cols.append(con[(h0 + q + j).ravel()])
             pq = p[h0:h0 + nq * d:d]
             b = nonlocal_coefficients(c.E[pq], c.nu[pq], c.r[pq])
-            groups.append((d, nq, h0, f0, tuple(self.scale * bi[:, None, None] for bi in b)))
+            # one material and radius (the paper's beds): scalars, since a [nq, 1, 1] factor
+            # broadcast over the d x d blocks took 1.5x as long (11.6 against 7.8 ms at
+            # 40,000 spheres, rho 0.70), for the same values
+            groups.append((d, nq, h0, f0, tuple(
+                float(self.scale * bi[0]) if len(bi) and np.ptp(bi) == 0
+                else self.scale * bi[:, None, None] for bi in b)))
             f0 += nq * d * d
         cat = lambda a: np.concatenate(a) if a else np.zeros(0, np.int64)  # noqa: E731
         indptr = np.zeros(nh + 1, np.int64)

@@ -156,8 +156,9 @@ def dense_algorithm2(x, r, E, nu, walls, reach, tol=1e-15):
     raise AssertionError("dense Algorithm 2 did not converge")
 
 
-def _eight_spheres():
-    """Eight spheres of two materials between a floor and a die wall, nonlocal, one rank."""
+def _eight_spheres(uniform=False):
+    """Eight spheres of two materials between a floor and a die wall, nonlocal, one rank
+    (uniform: one material and one radius, as the paper's beds)."""
     rng = np.random.default_rng(12)
     n = 8
     r = rng.uniform(0.9, 1.1, n)
@@ -166,6 +167,8 @@ def _eight_spheres():
              Cylinder("die", np.array([0.0, 0.0, 0.0]), np.array([0, 0, 1.0]), 2.7)]
     mats = [Material(100.0, 0.3), Material(60.0, 0.42)]
     species = rng.integers(0, 2, n)
+    if uniform:
+        r, mats, species = np.full(n, 1.02), mats[:1], np.zeros(n, np.int64)
     s = ParticleSystem(MPI.COMM_WORLD, Bed(x, r, species), mats, walls, skin=0.6)
     s.nonlocal_model = NonlocalModel(s, MODEL)
     s.rebuild()
@@ -185,9 +188,15 @@ def _gamma_nl_by_key(s):
     return ours
 
 
-def test_vectorized_sweep_matches_dense_algorithm2():
-    s, x, r, E, nu, walls = _eight_spheres()
+@pytest.mark.parametrize("uniform", [False, True])
+def test_vectorized_sweep_matches_dense_algorithm2(uniform):
+    """Per-particle coefficients (two materials, radii apart) and the scalar ones of a bed
+    of one material and radius (the paper's) give dense Algorithm 2's gamma_NL."""
+    s, x, r, E, nu, walls = _eight_spheres(uniform)
     ev = s.evaluate()
+    groups = s.nonlocal_model._st["groups"]
+    scalar = [isinstance(b, float) for g in groups for b in g[4]]
+    assert all(scalar) if uniform else not all(scalar)   # a group of one particle: scalars
     assert ev.finite and (ev.state.P > 0).sum() >= 6 and (ev.state.Pw > 0).sum() >= 2
     cons, ref = dense_algorithm2(x, r, E, nu, walls, reach=s.margin)
     ours = _gamma_nl_by_key(s)
