@@ -21,13 +21,23 @@ from scipy import sparse
 EYE = np.eye(3)
 
 
-def pair_blocks(s, geometric=True):
-    """Exact pair block; geometric=False drops -(P/d)(I - n n), which is negative under
-    compression, leaving a positive semi-definite K (a Gauss-Newton-like model)."""
-    nn = s.n[:, :, None] * s.n[:, None, :]
-    if not geometric:
-        return s.dP[:, None, None] * nn
-    return s.dP[:, None, None] * nn - (s.P / s.d)[:, None, None] * (EYE - nn)
+def pair_blocks(s, geometric=True, out=None):
+    """Exact pair block [m, 3, 3] (into out if given); geometric=False drops
+    -(P/d)(I - n n), which is negative under compression, leaving a positive semi-definite K
+    (a Gauss-Newton-like model)."""
+    # entry by entry on [m] arrays: broadcasting [m, 1, 1] and [m, 3, 1] factors over the
+    # blocks runs numpy's inner loops three long (1.4x as long at 220,000 pairs), same values
+    out = np.empty((len(s.dP), 3, 3)) if out is None else out
+    c = s.P / s.d if geometric else None
+    for k in range(3):
+        for l_ in range(k, 3):
+            nn = s.n[:, k] * s.n[:, l_]
+            v = s.dP * nn
+            if geometric:
+                v -= c * ((1.0 if k == l_ else 0.0) - nn)
+            out[:, k, l_] = v
+            out[:, l_, k] = v
+    return out
 
 
 def wall_blocks(s):
@@ -104,7 +114,10 @@ class Stiffness:
         """Block values [n_blocks, 3, 3] of K at contact state s."""
         c = self.contacts
         geometric = self.geometric if geometric is None else geometric
-        src = np.concatenate([pair_blocks(s, geometric), wall_blocks(s)])
+        m = len(s.P)
+        src = np.empty((m + len(s.Pw), 3, 3))   # filled in place, not concatenated
+        pair_blocks(s, geometric, out=src[:m])
+        src[m:] = wall_blocks(s)
         V = np.asarray(self.scatter @ src.reshape(-1, 9)).reshape(-1, 3, 3)
         # Rattlers, and directions no contact resists (a particle loaded only along z has
         # zero x, y rows), get the mean contact stiffness on the diagonal: their net force
