@@ -311,7 +311,7 @@ def compiled_fire(system, n_it, own_list=False):
             c = system.contacts
             lst = (c.a, c.b, c.rsum, c.nH, c.wp, lists.kind[c.ww], lists.pt[c.ww],
                    lists.dir[c.ww], lists.rad[c.ww], c.nHw, c.r, c.nl.x_ref)
-        it, need = fire_run(x, v, fs, it, n_it, *lst[:11], lst[11], system.margin, dmax, res)
+        it, need = fire_run(x, v, fs, it, n_it, *lst, system.margin, dmax, res)
         if need:
             t_rb -= time.perf_counter()
             if own_list:
