@@ -36,7 +36,8 @@ def pair_blocks(s, geometric=True, out=None):
             if geometric:
                 v -= c * ((1.0 if k == l_ else 0.0) - nn)
             out[:, k, l_] = v
-            out[:, l_, k] = v
+            if l_ != k:
+                out[:, l_, k] = v
     return out
 
 
