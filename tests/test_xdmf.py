@@ -278,9 +278,9 @@ def test_view_errors(result, tmp_path, monkeypatch):
         view_mod.view(result, tmp_path / "x.png")
 
 
-def test_pvbatch_retried_after_crash(tmp_path, monkeypatch):
-    """A render killed by a signal (CI saw one SIGABRT) is run again; one that keeps dying
-    reports ParaView's last lines, not a bare 'Aborted'."""
+def test_pvbatch_retried_after_crash(monkeypatch):
+    """A render killed by a signal (CI saw one SIGABRT) is run again, up to the retries
+    (what view() then reports: the next test)."""
     import subprocess
 
     from gran_petsc import view as view_mod
