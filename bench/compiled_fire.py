@@ -13,7 +13,7 @@ fire_step1.txt):
     .venv/bin/python bench/compiled_fire.py --run /tmp/r40 --load /tmp/r40/jammed_bed.h5 \
         --rho 0.6425809744
 
-The state is bench/jamming_diag.py's (--run, --load, --rho); np 1 only.  Both relax it for
+The state is bench/jamming_diag.py's (--run, --load, --rho).  Both relax it for
 --iterations FIRE iterations at -gran_ftol 1e-12 (never converged) with the package's defaults
 (stiffness masses, particle clip, FIRE 2.0; no restart within 5,000 iterations): the package's
 Fire (numpy/scipy) and one Numba loop per iteration doing the same arithmetic: pair and wall
@@ -23,7 +23,13 @@ so; and the same loop with its own list, a Numba cell list (pairs in cell order,
 candidates and Hertz constants by the package's numpy code).  The loop is compiled with
 fastmath (what a compiled code would use).  The trajectories are compared after --check
 iterations and at the end (the residual, the rebuilds); near jamming two summation orders may
-part, and the time per iteration is the measurement.  The brief keeps the package's hot paths
+part, and the time per iteration is the measurement.
+
+On any rank count (`mpirun -n 2 .venv/bin/python bench/compiled_fire.py ...`, the same
+arguments) the compiled passes run once per iteration between the package's halo gather and
+its collectives (one for the sums and maxima, one for the list's drift, as the package's FIRE
+has) with the package's list rebuilds: "compiled passes, halo, lists" (at np 1 also the fused
+loops above).  The brief keeps the package's hot paths
 in numpy/scipy: this only measures what that rule costs.
 """
 
@@ -196,6 +202,137 @@ def fire_run(x, v, fs, it0, n_it, a, b, rsum, nH, wp, wkind, wpt, wdir, wrad, nH
     return it, need
 
 
+@numba.njit(cache=False, fastmath=True)
+def eval_pass(xl, n_owned, a, b, w, rsum, nH, wp, wkind, wpt, wdir, wrad, nHw, r, grad, k):
+    """One rank's part of an evaluation (np >= 1): the gradient grad [n_owned, 3] and contact
+    stiffness k [n_owned] of its owned particles from the local positions xl (owned, then
+    ghosts); returns this rank's (sum w P, sum w, sum w P dP, max |grad|^2), pairs weighted by
+    w (a pair across ranks lives on both owners)."""
+    grad[:] = 0.0
+    k[:] = 0.0
+    fsum = 0.0
+    cnt = 0.0
+    kps = 0.0
+    for c in range(a.shape[0]):
+        i, j = a[c], b[c]
+        dx = xl[i, 0] - xl[j, 0]
+        dy = xl[i, 1] - xl[j, 1]
+        dz = xl[i, 2] - xl[j, 2]
+        d = np.sqrt(dx * dx + dy * dy + dz * dz)
+        g = rsum[c] - d
+        if g <= 0.0:
+            continue
+        root = np.sqrt(g)
+        P = nH[c] * g * root
+        dP = 1.5 * nH[c] * root
+        s = P / d
+        if i < n_owned:
+            grad[i, 0] -= s * dx
+            grad[i, 1] -= s * dy
+            grad[i, 2] -= s * dz
+            k[i] += dP
+        if j < n_owned:
+            grad[j, 0] += s * dx
+            grad[j, 1] += s * dy
+            grad[j, 2] += s * dz
+            k[j] += dP
+        fsum += w[c] * P
+        cnt += w[c]
+        kps += w[c] * P * dP
+    for c in range(wp.shape[0]):   # wall candidates are owned particles
+        p = wp[c]
+        if wkind[c] < 0:
+            dist = ((xl[p, 0] - wpt[c, 0]) * wdir[c, 0] + (xl[p, 1] - wpt[c, 1]) * wdir[c, 1]
+                    + (xl[p, 2] - wpt[c, 2]) * wdir[c, 2])
+            g = r[p] - dist
+            nx, ny, nz = wdir[c, 0], wdir[c, 1], wdir[c, 2]
+        else:
+            vx, vy, vz = xl[p, 0] - wpt[c, 0], xl[p, 1] - wpt[c, 1], xl[p, 2] - wpt[c, 2]
+            t = vx * wdir[c, 0] + vy * wdir[c, 1] + vz * wdir[c, 2]
+            vx -= t * wdir[c, 0]
+            vy -= t * wdir[c, 1]
+            vz -= t * wdir[c, 2]
+            rp = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-300)
+            g = r[p] - (wrad[c] - rp)
+            nx, ny, nz = -vx / rp, -vy / rp, -vz / rp
+        if g <= 0.0:
+            continue
+        root = np.sqrt(g)
+        P = nHw[c] * g * root
+        dP = 1.5 * nHw[c] * root
+        grad[p, 0] -= P * nx
+        grad[p, 1] -= P * ny
+        grad[p, 2] -= P * nz
+        k[p] += dP
+        fsum += P
+        cnt += 1.0
+        kps += P * dP
+    g2max = 0.0
+    for i in range(n_owned):
+        g2 = grad[i, 0] ** 2 + grad[i, 1] ** 2 + grad[i, 2] ** 2
+        if g2 > g2max:
+            g2max = g2
+    return fsum, cnt, kps, g2max
+
+
+@numba.njit(cache=False, fastmath=True)
+def mass_dots(grad, v, k, kbar):
+    """Masses max(k, kbar) into k; this rank's (F.v, v.M.v, a.M.a), a = F/M."""
+    Pw = 0.0
+    vv = 0.0
+    aa = 0.0
+    for i in range(grad.shape[0]):
+        m = max(k[i], kbar)
+        k[i] = m
+        for e in range(3):
+            f = -grad[i, e]
+            Pw += f * v[i, e]
+            vv += v[i, e] * m * v[i, e]
+            aa += (f / m) * m * (f / m)
+    return Pw, vv, aa
+
+
+@numba.njit(cache=False, fastmath=True)
+def step_pass(x, v, grad, k, x_ref, dt, alpha, mix, downhill, dmax):
+    """FIRE's update of this rank's owned x, v (in place), the particle clip; returns the two
+    largest displacements since the list's build (before or after the step)."""
+    n = x.shape[0]
+    if downhill:
+        for i in range(n):
+            for e in range(3):
+                x[i, e] -= 0.5 * dt * v[i, e]
+                v[i, e] = 0.0
+    else:
+        for i in range(n):
+            for e in range(3):
+                v[i, e] = v[i, e] * (1 - alpha) + mix * (-grad[i, e] / k[i])
+    u1 = 0.0
+    u2 = 0.0
+    step = np.empty(3)
+    for i in range(n):
+        big = 0.0
+        for e in range(3):
+            v[i, e] += dt * (-grad[i, e] / k[i])
+            step[e] = dt * v[i, e]
+            big = max(big, abs(step[e]))
+        sc = dmax / big if big > dmax else 1.0
+        d0 = 0.0
+        d1 = 0.0
+        for e in range(3):
+            q = x[i, e] - x_ref[i, e]
+            d0 += q * q
+            q += step[e] * sc
+            d1 += q * q
+            x[i, e] += step[e] * sc
+        u = np.sqrt(max(d0, d1))
+        if u > u1:
+            u2 = u1
+            u1 = u
+        elif u > u2:
+            u2 = u
+    return u1, u2
+
+
 @numba.njit(cache=False)
 def cell_pairs(x, r, margin):
     """Candidate pairs with |x_a - x_b| < r_a + r_b + margin, from a cell list of cells as
@@ -326,6 +463,62 @@ def compiled_fire(system, n_it, own_list=False):
     return sec, rebuilds, t_rb, res
 
 
+def compiled_fire_ranks(system, n_it, lists):
+    """(seconds, rebuilds, seconds of them, residual per iteration) of n_it FIRE iterations
+    on any rank count: each iteration the package's halo gather, then the compiled passes
+    (eval_pass, mass_dots, step_pass) with one collective for the sums and maxima and one for
+    the list's drift, as the package's FIRE has; the package's list rebuilds."""
+    part = system.part
+    fire = Fire(Equilibrium(system, method="fire"))
+    ksum, kcnt = part.sum_array(fire._kbar_terms(system.evaluate()))
+    kbar = ksum / kcnt
+    dt, alpha, n_pos = 0.2, fire.alpha0, 0
+    dt_max, dt_min, alpha0 = fire.dt_max, 0.02 * 0.2, fire.alpha0
+    n = system.n_owned
+    v = np.zeros((n, 3))
+    grad, k = np.empty((n, 3)), np.empty(n)
+    res = np.full(n_it, np.nan)
+    dmax = 0.02 * system.r_mean
+    rebuilds, t_rb = 0, 0.0
+
+    def arrays():
+        c = system.contacts
+        return (c.a, c.b, c.weight, c.rsum, c.nH, c.wp, lists.kind[c.ww], lists.pt[c.ww],
+                lists.dir[c.ww], lists.rad[c.ww], c.nHw, c.r), c.nl.x_ref
+
+    lst, x_ref = arrays()
+    part.comm.Barrier()
+    t = time.perf_counter()
+    for it in range(n_it):
+        xl = system.halo.gather(system.X)
+        fsum, cnt, kps, g2max = eval_pass(xl, n, *lst, grad, k)
+        Pw, vv, aa = mass_dots(grad, v, k, kbar)
+        rows = part.gather_rows([fsum, cnt, kps, Pw, vv, aa, g2max])
+        fsum, cnt, kps, Pw, vv, aa = rows[:, :6].sum(axis=0)
+        res[it] = np.sqrt(rows[:, 6].max()) / (fsum / cnt) if cnt > 0 else 0.0
+        if fsum > 0:
+            kbar = kps / fsum   # one iteration late, as the package's
+        if Pw > 0:
+            n_pos += 1
+            if n_pos > 5:
+                dt = min(dt * 1.1, dt_max)
+                alpha *= 0.99
+            mix, downhill = alpha * (np.sqrt(vv / aa) if aa > 0 else 0.0), False
+        else:
+            n_pos, dt, alpha, mix, downhill = 0, max(dt * 0.5, dt_min), alpha0, 0.0, True
+        x = system.X.getArray().reshape(-1, 3)   # owned rows, writable view
+        u1, u2 = step_pass(x, v, grad, k, x_ref, dt, alpha, mix, downhill, dmax)
+        del x
+        if 0.5 * np.sort(part.gather_rows([u1, u2]).ravel())[-2:].sum() > 0.5 * system.margin:
+            t_rb -= time.perf_counter()
+            system.rebuild()
+            lst, x_ref = arrays()
+            rebuilds += 1
+            t_rb += time.perf_counter()
+    part.comm.Barrier()
+    return time.perf_counter() - t, rebuilds, t_rb, res
+
+
 def package_fire(system, n_it):
     """(seconds, rebuilds, final residual) of n_it iterations of the package's FIRE."""
     eq = Equilibrium(system, method="fire")
@@ -343,42 +536,63 @@ def main():
     ap.add_argument("--check", type=int, default=30,
                     help="iterations over which the two trajectories are compared first")
     args = ap.parse_args(common.split_petsc_argv(sys.argv[1:])[1])
-    if MPI.COMM_WORLD.size != 1:
-        sys.exit("compiled_fire: np 1 only")
-    _, system = common.system_from_arguments(args, MPI.COMM_WORLD)
+    comm = MPI.COMM_WORLD
+    say = print if comm.rank == 0 else (lambda *a, **k: None)
+    _, system = common.system_from_arguments(args, comm)
     assert gopt.get_str("gran_fire_mass") == "stiffness" and gopt.get_str(
         "gran_fire_clip") == "particle" and gopt.get_int("gran_fire_restart") >= 5000
     x0 = system.X.copy()
+    lists = CompiledList(system)
+    np_ = comm.size
 
     def reset():
         x0.copy(system.X)
         system.rebuild()
 
-    # the first --check iterations: one trajectory (compiles the loop too)
-    *_, res_c = compiled_fire(system, args.check + 1)
+    def final_residual():
+        return system.evaluate().residual
+
+    # the first --check iterations: one trajectory (compiles the passes too)
+    *_, res_r = compiled_fire_ranks(system, args.check + 1, lists)
     reset()
     _, _, res_p = package_fire(system, args.check)
-    print(f"after {args.check} iterations: residual {res_p:.6e} (package) against "
-          f"{res_c[args.check]:.6e} (compiled), relative difference "
-          f"{abs(res_p - res_c[args.check]) / res_p:.1e}")
+    say(f"after {args.check} iterations: residual {res_p:.6e} (package) against "
+        f"{res_r[args.check]:.6e} (compiled passes, np {np_}), relative difference "
+        f"{abs(res_p - res_r[args.check]) / res_p:.1e}")
+    if np_ == 1:
+        reset()
+        *_, res_c = compiled_fire(system, args.check + 1)
+        say(f"  and {res_c[args.check]:.6e} (the compiled loop)")
     reset()
     t_p, rb_p, fin_p = package_fire(system, args.iterations)
     n = args.iterations
-    print(f"{system.n_owned} particles, {system.contacts.m} candidate pairs; Numba "
-          f"{numba.__version__}; {n} FIRE iterations, np 1")
-    print(f"  package                      {t_p:7.2f} s  {1e3 * t_p / n:6.2f} ms per iteration"
-          f"  {rb_p:4d} list rebuilds  residual at the end {fin_p:.3e}")
+    n_all, m_all = comm.allreduce(system.n_owned), comm.allreduce(system.contacts.m)
+    say(f"{n_all} particles, {m_all} candidate pairs (summed over ranks); Numba "
+        f"{numba.__version__}; {n} FIRE iterations, np {np_}")
+    say(f"  package                      {t_p:7.2f} s  {1e3 * t_p / n:6.2f} ms per iteration"
+        f"  {rb_p:4d} list rebuilds  residual at the end {fin_p:.3e}")
+    reset()
+    t_c, rb_c, t_rb, _ = compiled_fire_ranks(system, n, lists)
+    t_c, t_rb = comm.allreduce(t_c, op=MPI.MAX), comm.allreduce(t_rb, op=MPI.MAX)
+    fin = final_residual()
+    say(f"  {'compiled passes, halo, lists':28s} {t_c:7.2f} s  {1e3 * t_c / n:6.2f} ms per "
+        f"iteration  {rb_c:4d} list rebuilds  residual at the end {fin:.3e}")
+    say(f"  {'':28s} of it {t_rb:.2f} s in the list rebuilds "
+        f"({1e3 * t_rb / max(rb_c, 1):.1f} ms each), {1e3 * (t_c - t_rb) / n:.2f} ms per "
+        f"iteration outside them; the package's time / this: {t_p / t_c:.2f}")
+    if np_ > 1:
+        return
     for own, name in ((False, "compiled, the package's list"), (True, "compiled, a cell list")):
         reset()
         t_c, rb_c, t_rb, _ = compiled_fire(system, n, own_list=own)
         if own:
             system.rebuild()   # the package's list at the loop's x, for the residual
-        fin = system.evaluate().residual
-        print(f"  {name:28s} {t_c:7.2f} s  {1e3 * t_c / n:6.2f} ms per iteration  {rb_c:4d} "
-              f"list rebuilds  residual at the end {fin:.3e}")
-        print(f"  {'':28s} of it {t_rb:.2f} s in the list rebuilds "
-              f"({1e3 * t_rb / max(rb_c, 1):.1f} ms each), {1e3 * (t_c - t_rb) / n:.2f} ms per "
-              f"iteration in the loop; the package's time / this: {t_p / t_c:.2f}")
+        fin = final_residual()
+        say(f"  {name:28s} {t_c:7.2f} s  {1e3 * t_c / n:6.2f} ms per iteration  {rb_c:4d} "
+            f"list rebuilds  residual at the end {fin:.3e}")
+        say(f"  {'':28s} of it {t_rb:.2f} s in the list rebuilds "
+            f"({1e3 * t_rb / max(rb_c, 1):.1f} ms each), {1e3 * (t_c - t_rb) / n:.2f} ms per "
+            f"iteration in the loop; the package's time / this: {t_p / t_c:.2f}")
 
 
 if __name__ == "__main__":
