@@ -334,9 +334,10 @@ def step_pass(x, v, grad, k, x_ref, dt, alpha, mix, downhill, dmax):
 
 
 @numba.njit(cache=False)
-def cell_pairs(x, r, margin):
+def cell_pairs(x, r, margin, n_owned):
     """Candidate pairs with |x_a - x_b| < r_a + r_b + margin, from a cell list of cells as
-    wide as the largest reach, the particles copied in cell order (memory locality)."""
+    wide as the largest reach, the particles copied in cell order (memory locality); pairs
+    of two ghosts (local index >= n_owned) left out."""
     n = x.shape[0]
     reach = 2.0 * r.max() + margin
     lo = np.empty(3)
@@ -390,7 +391,8 @@ def cell_pairs(x, r, margin):
                             lim = rs[s] + rs[t] + margin
                             d2 = ((xs[s, 0] - xs[t, 0]) ** 2 + (xs[s, 1] - xs[t, 1]) ** 2
                                   + (xs[s, 2] - xs[t, 2]) ** 2)
-                            if d2 < lim * lim:
+                            if d2 < lim * lim and (order[s] < n_owned
+                                                   or order[t] < n_owned):
                                 if m == cap:   # grow
                                     a2 = np.empty(2 * cap, np.int64)
                                     b2 = np.empty(2 * cap, np.int64)
@@ -415,13 +417,16 @@ class CompiledList:
         self.pt = np.array([w.point for w in self.walls])
         self.dir = np.array([w.normal if isinstance(w, Plane) else w.axis for w in self.walls])
         self.rad = np.array([0.0 if isinstance(w, Plane) else w.radius for w in self.walls])
+        # by PETSc index (replicated, as the radii): for ranks_list's local particles
+        self.E_all = np.array([m.E for m in system.materials])[system.species]
+        self.nu_all = np.array([m.nu for m in system.materials])[system.species]
 
     def build(self, x):
         from gran_petsc.laws import hertz_constant
         from gran_petsc.neighbors import find_wall_candidates
 
         E, nu, r, margin = self.E, self.nu, self.r, self.system.margin
-        a, b = cell_pairs(x, r, margin)
+        a, b = cell_pairs(x, r, margin, len(x))
         wp, ww = find_wall_candidates(x, r, self.walls, margin)
         return (a, b, r[a] + r[b], hertz_constant(E[a], nu[a], r[a], E[b], nu[b], r[b]), wp,
                 self.kind[ww], self.pt[ww], self.dir[ww], self.rad[ww],
@@ -463,11 +468,34 @@ def compiled_fire(system, n_it, own_list=False):
     return sec, rebuilds, t_rb, res
 
 
-def compiled_fire_ranks(system, n_it, lists):
+def ranks_list(system, lists):
+    """A compiled code's list on any rank count: the package's new halo (ghosts within reach
+    of this rank's box), the pairs among owned and ghost particles by cell_pairs, the
+    weights, Hertz constants and wall candidates by the package's numpy code."""
+    from gran_petsc.laws import hertz_constant
+    from gran_petsc.neighbors import find_wall_candidates
+    from gran_petsc.parallel import Halo
+
+    system.halo.destroy()
+    system.halo = Halo(system.part, system.x_owned(), 2.0 * float(system.r.max()) + system.margin)
+    xl = system.halo.gather(system.X)
+    n = system.n_owned
+    r = system.r[system.halo.petsc]
+    E, nu = lists.E_all[system.halo.petsc], lists.nu_all[system.halo.petsc]
+    a, b = cell_pairs(xl, r, system.margin, n)
+    w = np.where((a < n) & (b < n), 1.0, 0.5)
+    wp, ww = find_wall_candidates(xl[:n], r[:n], system.walls, system.margin)
+    return (a, b, w, r[a] + r[b], hertz_constant(E[a], nu[a], r[a], E[b], nu[b], r[b]), wp,
+            lists.kind[ww], lists.pt[ww], lists.dir[ww], lists.rad[ww],
+            hertz_constant(E[wp], nu[wp], r[wp]), r), xl[:n].copy()
+
+
+def compiled_fire_ranks(system, n_it, lists, own_list=False):
     """(seconds, rebuilds, seconds of them, residual per iteration) of n_it FIRE iterations
     on any rank count: each iteration the package's halo gather, then the compiled passes
     (eval_pass, mass_dots, step_pass) with one collective for the sums and maxima and one for
-    the list's drift, as the package's FIRE has; the package's list rebuilds."""
+    the list's drift, as the package's FIRE has; the package's list rebuilds, or with own_list
+    ranks_list's."""
     part = system.part
     fire = Fire(Equilibrium(system, method="fire"))
     ksum, kcnt = part.sum_array(fire._kbar_terms(system.evaluate()))
@@ -486,7 +514,7 @@ def compiled_fire_ranks(system, n_it, lists):
         return (c.a, c.b, c.weight, c.rsum, c.nH, c.wp, lists.kind[c.ww], lists.pt[c.ww],
                 lists.dir[c.ww], lists.rad[c.ww], c.nHw, c.r), c.nl.x_ref
 
-    lst, x_ref = arrays()
+    lst, x_ref = ranks_list(system, lists) if own_list else arrays()   # untimed, as at np 1
     part.comm.Barrier()
     t = time.perf_counter()
     for it in range(n_it):
@@ -511,8 +539,11 @@ def compiled_fire_ranks(system, n_it, lists):
         del x
         if 0.5 * np.sort(part.gather_rows([u1, u2]).ravel())[-2:].sum() > 0.5 * system.margin:
             t_rb -= time.perf_counter()
-            system.rebuild()
-            lst, x_ref = arrays()
+            if own_list:
+                lst, x_ref = ranks_list(system, lists)
+            else:
+                system.rebuild()
+                lst, x_ref = arrays()
             rebuilds += 1
             t_rb += time.perf_counter()
     part.comm.Barrier()
@@ -571,15 +602,19 @@ def main():
         f"{numba.__version__}; {n} FIRE iterations, np {np_}")
     say(f"  package                      {t_p:7.2f} s  {1e3 * t_p / n:6.2f} ms per iteration"
         f"  {rb_p:4d} list rebuilds  residual at the end {fin_p:.3e}")
-    reset()
-    t_c, rb_c, t_rb, _ = compiled_fire_ranks(system, n, lists)
-    t_c, t_rb = comm.allreduce(t_c, op=MPI.MAX), comm.allreduce(t_rb, op=MPI.MAX)
-    fin = final_residual()
-    say(f"  {'compiled passes, halo, lists':28s} {t_c:7.2f} s  {1e3 * t_c / n:6.2f} ms per "
-        f"iteration  {rb_c:4d} list rebuilds  residual at the end {fin:.3e}")
-    say(f"  {'':28s} of it {t_rb:.2f} s in the list rebuilds "
-        f"({1e3 * t_rb / max(rb_c, 1):.1f} ms each), {1e3 * (t_c - t_rb) / n:.2f} ms per "
-        f"iteration outside them; the package's time / this: {t_p / t_c:.2f}")
+    for own, name in ((False, "compiled passes, halo, lists"),
+                      (True, "compiled passes, cell list")):
+        reset()
+        t_c, rb_c, t_rb, _ = compiled_fire_ranks(system, n, lists, own_list=own)
+        t_c, t_rb = comm.allreduce(t_c, op=MPI.MAX), comm.allreduce(t_rb, op=MPI.MAX)
+        if own:
+            system.rebuild()   # the package's list at the passes' x, for the residual
+        fin = final_residual()
+        say(f"  {name:28s} {t_c:7.2f} s  {1e3 * t_c / n:6.2f} ms per iteration  {rb_c:4d} "
+            f"list rebuilds  residual at the end {fin:.3e}")
+        say(f"  {'':28s} of it {t_rb:.2f} s in the list rebuilds "
+            f"({1e3 * t_rb / max(rb_c, 1):.1f} ms each), {1e3 * (t_c - t_rb) / n:.2f} ms per "
+            f"iteration outside them; the package's time / this: {t_p / t_c:.2f}")
     if np_ > 1:
         return
     for own, name in ((False, "compiled, the package's list"), (True, "compiled, a cell list")):
