@@ -61,6 +61,45 @@ except ImportError:
     sys.exit("compiled_fire: needs Numba (apt-get install python3-numba)")
 
 
+@numba.njit(cache=False, fastmath=True, inline="always")
+def wall_pass(x, wp, wkind, wpt, wdir, wrad, nHw, r, grad, k):
+    """The wall candidates' part of an evaluation: grad, k += theirs; returns their (sum P,
+    count, sum P dP).  wkind < 0: a plane, wdir its normal; else a cylinder, wdir its axis.
+    Inlined into both loops (their code is then what it was with the loop written out)."""
+    fsum = 0.0
+    cnt = 0.0
+    kps = 0.0
+    for c in range(wp.shape[0]):
+        p = wp[c]
+        if wkind[c] < 0:
+            dist = ((x[p, 0] - wpt[c, 0]) * wdir[c, 0] + (x[p, 1] - wpt[c, 1]) * wdir[c, 1]
+                    + (x[p, 2] - wpt[c, 2]) * wdir[c, 2])
+            g = r[p] - dist
+            nx, ny, nz = wdir[c, 0], wdir[c, 1], wdir[c, 2]
+        else:
+            vx, vy, vz = x[p, 0] - wpt[c, 0], x[p, 1] - wpt[c, 1], x[p, 2] - wpt[c, 2]
+            t = vx * wdir[c, 0] + vy * wdir[c, 1] + vz * wdir[c, 2]
+            vx -= t * wdir[c, 0]
+            vy -= t * wdir[c, 1]
+            vz -= t * wdir[c, 2]
+            rp = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-300)
+            g = r[p] - (wrad[c] - rp)
+            nx, ny, nz = -vx / rp, -vy / rp, -vz / rp
+        if g <= 0.0:
+            continue
+        root = np.sqrt(g)
+        P = nHw[c] * g * root
+        dP = 1.5 * nHw[c] * root
+        grad[p, 0] -= P * nx
+        grad[p, 1] -= P * ny
+        grad[p, 2] -= P * nz
+        k[p] += dP
+        fsum += P
+        cnt += 1.0
+        kps += P * dP
+    return fsum, cnt, kps
+
+
 @numba.njit(cache=False, fastmath=True)
 def fire_run(x, v, fs, it0, n_it, a, b, rsum, nH, wp, wkind, wpt, wdir, wrad, nHw, r,
              x_ref, margin, dmax, res_out):
@@ -105,34 +144,10 @@ def fire_run(x, v, fs, it0, n_it, a, b, rsum, nH, wp, wkind, wpt, wdir, wrad, nH
             fsum += P
             cnt += 1.0
             kps += P * dP
-        for c in range(wp.shape[0]):
-            p, w = wp[c], wkind[c]
-            if w < 0:   # plane: wdir its normal
-                dist = ((x[p, 0] - wpt[c, 0]) * wdir[c, 0] + (x[p, 1] - wpt[c, 1]) * wdir[c, 1]
-                        + (x[p, 2] - wpt[c, 2]) * wdir[c, 2])
-                g = r[p] - dist
-                nx, ny, nz = wdir[c, 0], wdir[c, 1], wdir[c, 2]
-            else:       # cylinder: wdir its axis
-                vx, vy, vz = x[p, 0] - wpt[c, 0], x[p, 1] - wpt[c, 1], x[p, 2] - wpt[c, 2]
-                t = vx * wdir[c, 0] + vy * wdir[c, 1] + vz * wdir[c, 2]
-                vx -= t * wdir[c, 0]
-                vy -= t * wdir[c, 1]
-                vz -= t * wdir[c, 2]
-                rp = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-300)
-                g = r[p] - (wrad[c] - rp)
-                nx, ny, nz = -vx / rp, -vy / rp, -vz / rp
-            if g <= 0.0:
-                continue
-            root = np.sqrt(g)
-            P = nHw[c] * g * root
-            dP = 1.5 * nHw[c] * root
-            grad[p, 0] -= P * nx
-            grad[p, 1] -= P * ny
-            grad[p, 2] -= P * nz
-            k[p] += dP
-            fsum += P
-            cnt += 1.0
-            kps += P * dP
+        wf, wc, wk = wall_pass(x, wp, wkind, wpt, wdir, wrad, nHw, r, grad, k)
+        fsum += wf
+        cnt += wc
+        kps += wk
         g2max = 0.0
         for i in range(n):
             g2 = grad[i, 0] ** 2 + grad[i, 1] ** 2 + grad[i, 2] ** 2
@@ -239,34 +254,10 @@ def eval_pass(xl, n_owned, a, b, w, rsum, nH, wp, wkind, wpt, wdir, wrad, nHw, r
         fsum += w[c] * P
         cnt += w[c]
         kps += w[c] * P * dP
-    for c in range(wp.shape[0]):   # wall candidates are owned particles
-        p = wp[c]
-        if wkind[c] < 0:
-            dist = ((xl[p, 0] - wpt[c, 0]) * wdir[c, 0] + (xl[p, 1] - wpt[c, 1]) * wdir[c, 1]
-                    + (xl[p, 2] - wpt[c, 2]) * wdir[c, 2])
-            g = r[p] - dist
-            nx, ny, nz = wdir[c, 0], wdir[c, 1], wdir[c, 2]
-        else:
-            vx, vy, vz = xl[p, 0] - wpt[c, 0], xl[p, 1] - wpt[c, 1], xl[p, 2] - wpt[c, 2]
-            t = vx * wdir[c, 0] + vy * wdir[c, 1] + vz * wdir[c, 2]
-            vx -= t * wdir[c, 0]
-            vy -= t * wdir[c, 1]
-            vz -= t * wdir[c, 2]
-            rp = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-300)
-            g = r[p] - (wrad[c] - rp)
-            nx, ny, nz = -vx / rp, -vy / rp, -vz / rp
-        if g <= 0.0:
-            continue
-        root = np.sqrt(g)
-        P = nHw[c] * g * root
-        dP = 1.5 * nHw[c] * root
-        grad[p, 0] -= P * nx
-        grad[p, 1] -= P * ny
-        grad[p, 2] -= P * nz
-        k[p] += dP
-        fsum += P
-        cnt += 1.0
-        kps += P * dP
+    wf, wc, wk = wall_pass(xl, wp, wkind, wpt, wdir, wrad, nHw, r, grad, k)   # owned
+    fsum += wf
+    cnt += wc
+    kps += wk
     g2max = 0.0
     for i in range(n_owned):
         g2 = grad[i, 0] ** 2 + grad[i, 1] ** 2 + grad[i, 2] ** 2
